@@ -1,11 +1,12 @@
 """NNaLF's time per frame, from the RGB image (240 x 320 x 3 uint8) to the line and the features.
 
 For each checkpoint given (default: the shipped one) and each inference choice (eager or traced
-and frozen; fp32 or bf16 autocast; channels_last throughout) prints one JSON line with the median
-and the 90th percentile [ms] of: the network alone (``probabilities``: resize, normalisation,
-UNet++, sigmoid), the whole extractor (``extract_rgb``: plus the line fit) and the features
-(``features``: plus ``line_to_features``). Frames: rendered straight ridges of the test-style
-renderer. Run: ``.venv/bin/python benchmarks/nnalf_speed.py [--threads 2] [CKPT ...]``.
+and frozen; fp32 or bf16 autocast; channels_last (NHWC) or contiguous (NCHW) memory) prints one
+JSON line with the median and the 90th percentile [ms] of: the network alone (``probabilities``:
+resize, normalisation, UNet++, sigmoid), the whole extractor (``extract_rgb``: plus the line fit)
+and the features (``features``: plus ``line_to_features``). Frames: rendered straight ridges of
+the test-style renderer. Run: ``.venv/bin/python benchmarks/nnalf_speed.py [--threads 2] [CKPT
+...]``.
 """
 
 from __future__ import annotations
@@ -69,8 +70,13 @@ def main() -> None:
     model_k = TactileModel()
     for ckpt in args.checkpoints:
         model = load_segmenter(ckpt)
-        for mode, precision in (("eager", "fp32"), ("eager", "bf16"), ("trace", "fp32")):
-            seg = Segmenter(load_segmenter(ckpt), mode, precision)  # type: ignore[arg-type]
+        choices = [
+            *(("eager", "fp32", "channels_last"), ("eager", "bf16", "channels_last")),
+            *(("trace", "fp32", "channels_last"), ("eager", "fp32", "contiguous")),
+            ("trace", "fp32", "contiguous"),
+        ]
+        for mode, precision, layout in choices:
+            seg = Segmenter(load_segmenter(ckpt), mode, precision, layout)  # type: ignore[arg-type]
             ex = NnalfExtractor(seg)
             row: dict[str, object] = {
                 "checkpoint": Path(ckpt).name,
@@ -79,6 +85,7 @@ def main() -> None:
                 "parameters": parameter_count(model),
                 "mode": mode,
                 "precision": precision,
+                "layout": layout,
                 "threads": args.threads,
             }
             for name, fn in (

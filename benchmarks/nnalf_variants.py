@@ -1,12 +1,12 @@
 """Accuracy of NNaLF checkpoints (and inference choices) on a labelled dataset, as Table I.
 
-For each checkpoint, each inference choice (traced fp32, eager bf16) and each pixel weighting of
-the line fit (``per_length``, ``probability``), runs the extractor frame by frame on a `vbt
-dataset make` folder (RGB in, line out, as ``vbt eval-extractors`` does) and prints one JSON line:
-the mean IoU of the segmentation (at the network's size) and Table I's numbers (position and
-orientation RMSE and STD over the detected frames, discrepancy rate with a missed frame counting
-100 %, missed and false detections), overall and on the multi-contact frames. Run:
-``.venv/bin/python benchmarks/nnalf_variants.py --data DIR CKPT ...``.
+For each checkpoint, each inference choice (traced fp32, eager bf16, either memory layout) and
+each pixel weighting of the line fit (``per_length``, ``probability``), runs the extractor frame
+by frame on a `vbt dataset make` folder (RGB in, line out, as ``vbt eval-extractors`` does) and
+prints one JSON line: the mean IoU of the segmentation (at the network's size) and Table I's
+numbers (position and orientation RMSE and STD over the detected frames, discrepancy rate with a
+missed frame counting 100 %, missed and false detections), overall and on the multi-contact
+frames. Run: ``.venv/bin/python benchmarks/nnalf_variants.py --data DIR CKPT ...``.
 """
 
 from __future__ import annotations
@@ -34,7 +34,12 @@ def main() -> None:
     parser.add_argument("checkpoints", nargs="+")
     parser.add_argument("--data", required=True)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--modes", nargs="+", default=["trace-fp32", "eager-bf16"])
+    parser.add_argument(
+        "--modes",
+        nargs="+",
+        default=["trace-fp32", "eager-bf16"],
+        help="MODE-PRECISION[-LAYOUT]: trace-fp32, eager-fp32, eager-bf16, trace-fp32-contiguous ...",
+    )
     parser.add_argument(
         "--weightings", nargs="+", default=["per_length"], choices=["per_length", "probability"]
     )
@@ -50,8 +55,10 @@ def main() -> None:
             cv2.cvtColor(cv2.imread(str(image_path(data.root, sid))), cv2.COLOR_BGR2RGB) for sid in data.ids
         ]
         for choice in args.modes:
-            mode, precision = choice.split("-")
-            ex = NnalfExtractor(Segmenter(load_segmenter(ckpt), mode, precision))  # type: ignore[arg-type]
+            mode, precision, *rest = choice.split("-")
+            layout = rest[0] if rest else "channels_last"
+            seg = Segmenter(load_segmenter(ckpt), mode, precision, layout)  # type: ignore[arg-type]
+            ex = NnalfExtractor(seg)
             probs = [ex.segment(rgb) for rgb in rgbs]
             for weighting in args.weightings:
                 lines = [

@@ -12,7 +12,8 @@ Layout of a dataset folder ``DIR`` (ids are the sample indices, zero-padded to 6
                               center_px (float64 2, [x, y]), angle_rad (float64), s1, s2 (float64
                               3), xi (float64 4), contact (bool), multi_contact (bool)
 
-The ground-truth line is (center_px, angle_rad), NaN without contact; s1, s2, xi are NaN where
+The ground-truth line is (center_px, angle_rad), NaN without contact; read back, its segment is the
+extent of ``contour_px`` along it (``with_extent``); s1, s2, xi are NaN where
 the target crest is not in contact on both image columns. See ``shared/perception/dataset.py``
 for the definitions. No per-sample background image is stored: extractors that work on depth
 take the ``depth`` label (the paper's depth input), and a method that must recover depth from
@@ -31,7 +32,7 @@ import cv2
 import numpy as np
 
 from shared.perception.dataset import Sample
-from shared.perception.lines import ContourLine
+from shared.perception.lines import ContourLine, with_extent
 
 INDEX_FILE = "index.json"
 IMAGES_DIR = "images"
@@ -116,10 +117,12 @@ def write_dataset(root: str | Path, samples: Sequence[Sample], seed: int, split:
     return write_index(root, seed, split, entries)
 
 
-def _line_of(center: np.ndarray, angle: float) -> ContourLine | None:
-    if not (np.all(np.isfinite(center)) and math.isfinite(angle)):
+def ground_truth_line(center: np.ndarray, angle: float, contour_px: np.ndarray) -> ContourLine | None:
+    """The labelled line: midpoint and angle, its segment the crest pixels' extent; None without
+    contact (NaN) or without crest pixels."""
+    if not (np.all(np.isfinite(center)) and math.isfinite(angle)) or len(contour_px) == 0:
         return None
-    return ContourLine(center_px=center, angle_rad=angle)
+    return with_extent(ContourLine(center_px=center, angle_rad=angle), np.asarray(contour_px, dtype=float))
 
 
 def read_sample(root: str | Path, sid: str) -> dict[str, Any]:
@@ -150,7 +153,7 @@ def read_sample(root: str | Path, sid: str) -> dict[str, Any]:
     out["multi_contact"] = bool(labels["multi_contact"])
     if out["depth"].shape != out["rgb"].shape[:2] or out["mask"].shape != out["rgb"].shape[:2]:
         raise ValueError(f"{lab_file}: depth/mask shape does not match the image {out['rgb'].shape[:2]}")
-    out["line"] = _line_of(out["center_px"], out["angle_rad"])
+    out["line"] = ground_truth_line(out["center_px"], out["angle_rad"], out["contour_px"])
     return out
 
 

@@ -21,17 +21,18 @@ tactile points and features come from ``line_to_features``. ``time_ms`` covers t
 after reading the file (background estimate, depth, extraction, features).
 
 Table I (``eval-extractors``). Classical methods get the ``depth`` label normalised
-(``normalise_depth``), NNaLF the RGB image, as in the paper. Per frame with a target contour:
-the position error (``position_error_px``: the detected midpoint's distance from the true line),
-the orientation error (``orientation_error_rad``) and the pixel discrepancy
-(``pixel_discrepancy`` against the labelled contour pixels). **A missed detection** (no line on a
-frame with a contour) counts as a discrepancy of 100 % in the discrepancy rate and is left out of
-the position and orientation RMSE and STD, but counted (``missed`` in ``details.json`` and the
-Markdown table). Frames without contact count only for the false detections and the time.
-RMSE = sqrt(mean(e^2)), STD = the standard deviation of e (over the detected frames);
-``time_ms`` is the mean time of the extractor's call on its prepared input (every frame of the
-subset), its STD in ``details.json``. Subsets: "all" and "multi_contact" (the frames whose
-``multi_contact`` flag is set).
+(``normalise_depth``), NNaLF the RGB image, as in the paper. Per frame with a target contour: the
+position error (``position_error_px``: the detected midpoint's distance from the true line), the
+orientation error (``orientation_error_rad``) and the pixel discrepancy (``line_discrepancy``: the
+share of the true line's pixels more than 10 px from the detected line; ``crest_discrepancy``,
+against the labelled crest pixels, goes to ``details.json`` and ``per_frame.csv`` only, its floor
+being the true line's own on curved contours). **A missed detection** (no line on a frame with a
+contour) counts as a discrepancy of 100 % in the discrepancy rate and is left out of the position
+and orientation RMSE and STD, but counted (``missed`` in ``details.json`` and the Markdown table).
+Frames without contact count only for the false detections and the time. RMSE = sqrt(mean(e^2)),
+STD = the standard deviation of e (over the detected frames); ``time_ms`` is the mean time of the
+extractor's call on its prepared input (every frame of the subset), its STD in ``details.json``.
+Subsets: "all" and "multi_contact" (the frames whose ``multi_contact`` flag is set).
 """
 
 from __future__ import annotations
@@ -61,10 +62,11 @@ from shared.perception.depth_from_rgb import ColourGradientModel, depth_from_rgb
 from shared.perception.extractors import Extractor, make_extractor, normalise_depth
 from shared.perception.lines import (
     ContourLine,
+    crest_discrepancy,
     discrepancy_rate,
+    line_discrepancy,
     line_to_features,
     orientation_error_rad,
-    pixel_discrepancy,
     position_error_px,
 )
 from shared.perception.render import TactileRenderer, calibration_presses
@@ -394,14 +396,15 @@ def _stats(errors: list[float]) -> tuple[float | None, float | None]:
     return float(np.sqrt(np.mean(e * e))), float(np.std(e))
 
 
-def _subset_metrics(rows: list[dict[str, Any]], contours: dict[str, np.ndarray]) -> dict[str, Any]:
+def _subset_metrics(rows: list[dict[str, Any]], true_lines: dict[str, ContourLine]) -> dict[str, Any]:
     """Table I's numbers (and the details) of one method over the frames ``rows``."""
     with_contour = [r for r in rows if r["has_contour"]]
     detected = [r for r in with_contour if r["detected"]]
     pos_rmse, pos_std = _stats([r["position_error_px"] for r in detected])
     ori_rmse, ori_std = _stats([r["orientation_error_rad"] for r in detected])
     lines = [r["line"] for r in with_contour]
-    disc = discrepancy_rate(lines, [contours[r["id"]] for r in with_contour]) if with_contour else None
+    disc = discrepancy_rate(lines, [true_lines[r["id"]] for r in with_contour]) if with_contour else None
+    crest = [r["crest_discrepancy"] for r in with_contour]
     times = np.array([r["time_ms"] for r in rows], dtype=float)
     table = {
         "position_rmse_px": pos_rmse,
@@ -420,6 +423,7 @@ def _subset_metrics(rows: list[dict[str, Any]], contours: dict[str, np.ndarray])
         "no_contact_frames": sum(1 for r in rows if not r["has_contour"]),
         "time_std_ms": float(times.std()) if len(times) else None,
         "time_p99_ms": float(np.percentile(times, 99)) if len(times) else None,
+        "crest_discrepancy_pct": 100.0 * float(np.mean(crest)) if crest else None,
     }
     return {"table": table, "details": details}
 
@@ -453,13 +457,14 @@ def _markdown(
                 f"| {_fmt(t['discrepancy_pct'], 2)} | {_fmt(t['time_ms'], 2)} ± {_fmt(d['time_std_ms'], 2)} "
                 f"| {d['missed']} / {d['with_contour']} |"
             )
-        lines.append(f"| (ground-truth line) | 0 | 0 | {_fmt(floor[subset], 2)} | | |")
         lines.append("")
     lines.append(
-        "Missed detections count 100 % in the discrepancy rate and are left out of the RMSE and STD. "
-        "Classical methods get the depth label normalised to [0, 255], NNaLF the RGB image. The "
-        "ground-truth line's own discrepancy is the floor a curved or cornered contour puts under "
-        "any straight line."
+        "Discrepancy rate: the share of the ground-truth line's pixels more than 10 px from the "
+        "detected line. Missed detections count 100 % in it and are left out of the RMSE and STD. "
+        "Classical methods get the depth label normalised to [0, 255], NNaLF the RGB image. "
+        "Against the labelled crest pixels instead (details.json), even the ground-truth line "
+        f"scores {_fmt(floor['all'], 2)} % (multi-contact {_fmt(floor['multi_contact'], 2)} %): "
+        "the bend of curved and cornered contours."
     )
     return "\n".join(lines) + "\n"
 
@@ -486,18 +491,19 @@ def _box_plots(rows: dict[str, list[dict[str, Any]]], methods: Sequence[str], pa
 
 
 def evaluate_extractors(
-    dataset: Path, out: Path, methods: Sequence[str], progress: bool = True
+    dataset: Path, out: Path, methods: Sequence[str], progress: bool = True, threads: int | None = None
 ) -> tuple[dict[str, Any], dict[str, str]]:
     """Run the methods over a dataset and write table.json, table.md, details.json, per_frame.csv
     and the box plots (figure7.png, figure7_multi_contact.png); returns the table and the reasons
-    of the methods that were not available."""
+    of the methods that were not available. ``threads``: NNaLF's torch threads (process-wide; None
+    leaves torch's default)."""
     reader = DatasetReader(dataset)
     if len(reader) == 0:
         raise ValueError(f"{dataset}: the dataset has no samples")
     extractors: dict[str, Extractor] = {}
     reasons: dict[str, str] = {}
     for m in methods:
-        ex, why = _load_extractor(m)
+        ex, why = _load_extractor(m, threads)
         if ex is None:
             reasons[m] = why
         else:
@@ -530,12 +536,14 @@ def evaluate_extractors(
                 "position_error_px": math.nan,
                 "orientation_error_rad": math.nan,
                 "discrepancy": math.nan,
+                "crest_discrepancy": math.nan,
             }
             if has_contour and line is not None and true_line is not None:
                 row["position_error_px"] = position_error_px(line, true_line)
                 row["orientation_error_rad"] = orientation_error_rad(line, true_line)
-            if has_contour:
-                row["discrepancy"] = pixel_discrepancy(line, sample["contour_px"])
+            if has_contour and true_line is not None:
+                row["discrepancy"] = line_discrepancy(line, true_line)
+                row["crest_discrepancy"] = crest_discrepancy(line, sample["contour_px"])
             rows[m].append(row)
     table: dict[str, Any] = {"all": {}, "multi_contact": {}}
     details: dict[str, Any] = {"all": {}, "multi_contact": {}}
@@ -546,19 +554,16 @@ def evaluate_extractors(
                 details[subset][m] = {"unavailable": reasons[m]}
                 continue
             chosen = rows[m] if subset == "all" else [r for r in rows[m] if r["id"] in multi]
-            metrics = _subset_metrics(chosen, contours)
+            metrics = _subset_metrics(chosen, true_lines)
             table[subset][m] = metrics["table"]
             details[subset][m] = metrics["details"]
-    # The discrepancy of the ground-truth line itself: the floor that a curved or cornered
-    # contour's bend puts under every straight-line method.
+    # The crest discrepancy of the ground-truth line itself: the floor that a curved or cornered
+    # contour's bend puts under every straight line, and why Table I compares lines instead.
     floor: dict[str, float | None] = {}
     for subset in ("all", "multi_contact"):
         chosen = [sid for sid in true_lines if subset == "all" or sid in multi]
-        floor[subset] = (
-            discrepancy_rate([true_lines[sid] for sid in chosen], [contours[sid] for sid in chosen])
-            if chosen
-            else None
-        )
+        shares = [crest_discrepancy(true_lines[sid], contours[sid]) for sid in chosen]
+        floor[subset] = 100.0 * float(np.mean(shares)) if shares else None
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.json").write_text(json.dumps(table, indent=1) + "\n")
     info = {
@@ -566,7 +571,7 @@ def evaluate_extractors(
         "seed": reader.seed,
         "split": reader.split,
         "n": len(reader),
-        "ground_truth_line_discrepancy_pct": floor,
+        "ground_truth_line_crest_discrepancy_pct": floor,
     }
     (out / "details.json").write_text(json.dumps({**info, **details}, indent=1) + "\n")
     (out / "table.md").write_text(_markdown(table, details, methods, floor))
@@ -575,7 +580,7 @@ def evaluate_extractors(
         writer.writerow(
             [
                 *("id", "method", "multi_contact", "has_contour", "detected", "position_error_px"),
-                *("orientation_error_rad", "discrepancy", "time_ms"),
+                *("orientation_error_rad", "discrepancy", "crest_discrepancy", "time_ms"),
             ]
         )
         for m, method_rows in rows.items():
@@ -584,6 +589,7 @@ def evaluate_extractors(
                     [
                         *(r["id"], m, r["id"] in multi, r["has_contour"], r["detected"]),
                         *(r["position_error_px"], r["orientation_error_rad"], r["discrepancy"]),
+                        r["crest_discrepancy"],
                         round(r["time_ms"], 4),
                     ]
                 )
@@ -599,7 +605,9 @@ def evaluate_extractors(
 def cmd_eval_extractors(args: argparse.Namespace) -> int:
     methods = list(dict.fromkeys(args.methods))
     try:
-        _, reasons = evaluate_extractors(Path(args.dataset), Path(args.out), methods, not args.quiet)
+        _, reasons = evaluate_extractors(
+            Path(args.dataset), Path(args.out), methods, not args.quiet, args.threads
+        )
     except ValueError as error:
         print(f"vbt eval-extractors: {error}", file=sys.stderr)
         return 2
@@ -613,6 +621,16 @@ def cmd_eval_extractors(args: argparse.Namespace) -> int:
 
 
 # --- registration -------------------------------------------------------------------------------
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
 
 
 def add_perception_commands(sub: argparse._SubParsersAction) -> None:
@@ -656,5 +674,11 @@ def add_perception_commands(sub: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--dataset", required=True, help="a folder written by `vbt dataset make`")
     evaluate.add_argument("--out", required=True, help="output folder")
     evaluate.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    evaluate.add_argument(
+        "--threads",
+        type=_positive_int,
+        default=None,
+        help="NNaLF's torch threads (default: torch's; 1 on a machine whose other cores are busy)",
+    )
     evaluate.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluate.set_defaults(func=cmd_eval_extractors)

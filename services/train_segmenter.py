@@ -50,11 +50,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from services.dataset_io import DatasetReader, image_path, label_path
+from services.dataset_io import DatasetReader, ground_truth_line, image_path, label_path
 from shared.perception.lines import (
     ContourLine,
+    line_discrepancy,
     orientation_error_rad,
-    pixel_discrepancy,
     position_error_px,
 )
 
@@ -85,8 +85,7 @@ class SplitArrays:
     ids: list[str]
     images: np.ndarray  # (N, h, w, 3) uint8 RGB
     masks: np.ndarray  # (N, h, w) uint8: the soft target mask times 255
-    lines: list[ContourLine | None]  # ground-truth lines (sensor pixels), None without a contour
-    contours: list[np.ndarray]  # labelled contour pixels (K, 2) [u, v]
+    lines: list[ContourLine | None]  # ground-truth lines (sensor pixels, with extent), None without a contour
     multi_contact: np.ndarray  # (N,) bool
     image_size: tuple[int, int]  # (width, height) of the sensor images
 
@@ -108,7 +107,6 @@ def load_split(
     images = np.empty((len(entries), h, w, 3), np.uint8)
     masks = np.empty((len(entries), h, w), np.uint8)
     lines: list[ContourLine | None] = []
-    contours: list[np.ndarray] = []
     multi = np.zeros(len(entries), bool)
     image_size: tuple[int, int] | None = None
     for i, entry in enumerate(tqdm(entries, desc=f"reading {Path(root).name}", disable=not progress)):
@@ -135,13 +133,9 @@ def load_split(
             raise ValueError(f"{label_path(root, sid)}: mask shape {mask.shape} differs from the image's")
         images[i] = resize_rgb(rgb, input_size)
         masks[i] = np.rint(resize_mask(mask, input_size) * 255.0).astype(np.uint8)
-        has_line = bool(np.all(np.isfinite(center)) and math.isfinite(angle) and len(contour) > 0)
-        lines.append(ContourLine(center, angle) if has_line else None)
-        contours.append(contour)
+        lines.append(ground_truth_line(center, angle, contour))
     assert image_size is not None
-    return SplitArrays(
-        Path(root), [e["id"] for e in entries], images, masks, lines, contours, multi, image_size
-    )
+    return SplitArrays(Path(root), [e["id"] for e in entries], images, masks, lines, multi, image_size)
 
 
 # --- augmentation and loss -----------------------------------------------------------------------
@@ -283,7 +277,7 @@ def line_metrics(
             false += line is not None
             continue
         with_contour += 1
-        disc.append(pixel_discrepancy(line, data.contours[i]))
+        disc.append(line_discrepancy(line, truth))
         if line is None:
             missed += 1
             continue

@@ -10,12 +10,15 @@ import pytest
 from shared.perception.lines import (
     ContourLine,
     crest_depth,
+    crest_discrepancy,
     discrepancy_rate,
     fit_line_weighted,
+    line_discrepancy,
+    line_pixels,
     line_to_features,
     orientation_error_rad,
-    pixel_discrepancy,
     position_error_px,
+    with_extent,
     wrap_half_turn,
 )
 from shared.tactile_model import TactileModel
@@ -234,26 +237,61 @@ def test_orientation_error_is_modulo_pi(a: float, b: float, err: float) -> None:
     assert e == pytest.approx(err, abs=1e-12)
 
 
-def test_pixel_discrepancy_counts_pixels_beyond_tolerance() -> None:
+def test_crest_discrepancy_counts_pixels_beyond_tolerance() -> None:
     x = np.arange(0.0, 100.0)
     truth = np.concatenate([np.stack([x, np.full_like(x, 55.0)], 1), np.stack([x, np.full_like(x, 65.0)], 1)])
     detected = ContourLine([50.0, 50.0], 0.0)
-    assert pixel_discrepancy(detected, truth, tol_px=10.0) == pytest.approx(0.5)
-    assert pixel_discrepancy(detected, truth, tol_px=20.0) == 0.0
-    assert pixel_discrepancy(None, truth) == 1.0
+    assert crest_discrepancy(detected, truth, tol_px=10.0) == pytest.approx(0.5)
+    assert crest_discrepancy(detected, truth, tol_px=20.0) == 0.0
+    assert crest_discrepancy(None, truth) == 1.0
     mask = np.zeros((H, W), dtype=bool)
     mask[55, :100] = True
     mask[65, :100] = True
-    assert pixel_discrepancy(detected, mask, tol_px=10.0) == pytest.approx(0.5)
+    assert crest_discrepancy(detected, mask, tol_px=10.0) == pytest.approx(0.5)
     with pytest.raises(ValueError):
-        pixel_discrepancy(detected, np.zeros((H, W), dtype=bool))
+        crest_discrepancy(detected, np.zeros((H, W), dtype=bool))
     with pytest.raises(ValueError):
-        pixel_discrepancy(detected, truth, tol_px=-1.0)
+        crest_discrepancy(detected, truth, tol_px=-1.0)
+
+
+def test_line_pixels_sample_the_segment_every_pixel() -> None:
+    seg = ContourLine([50.0, 20.0], 0.0, length_px=10.0, endpoints_px=[[45.0, 20.0], [55.0, 20.0]])
+    pts = line_pixels(seg)
+    assert pts.shape == (11, 2)
+    np.testing.assert_allclose(pts[:, 0], np.arange(45.0, 56.0))
+    # Without endpoints: the length centred on the midpoint; a zero length gives the midpoint.
+    np.testing.assert_allclose(
+        line_pixels(ContourLine([50.0, 20.0], math.pi / 2, length_px=4.0))[[0, -1]],
+        [[50.0, 18.0], [50.0, 22.0]],
+        atol=1e-12,
+    )
+    np.testing.assert_allclose(line_pixels(ContourLine([3.0, 4.0], 0.3)), [[3.0, 4.0]])
+
+
+def test_with_extent_spans_the_points_projected_on_the_line() -> None:
+    line = with_extent(ContourLine([50.0, 50.0], 0.0), np.array([[20.0, 53.0], [90.0, 47.0], [60.0, 50.0]]))
+    assert line.length_px == pytest.approx(70.0)
+    np.testing.assert_allclose(line.endpoints_px, [[20.0, 50.0], [90.0, 50.0]])
+    np.testing.assert_allclose(line.center_px, [50.0, 50.0])  # the labelled midpoint is kept
+
+
+def test_line_discrepancy_is_zero_for_an_exact_line_and_grows_with_offset_and_tilt() -> None:
+    truth = ContourLine([100.0, 100.0], 0.0, length_px=200.0, endpoints_px=[[0.0, 100.0], [200.0, 100.0]])
+    assert line_discrepancy(truth, truth) == 0.0
+    assert line_discrepancy(ContourLine([10.0, 109.0], 0.0), truth) == 0.0  # within 10 px everywhere
+    assert line_discrepancy(ContourLine([10.0, 111.0], 0.0), truth) == 1.0
+    # Tilted through the midpoint: pixels beyond |x - 100| tan(a) > 10 are errors.
+    tilted = ContourLine([100.0, 100.0], math.atan(0.2))
+    assert line_discrepancy(tilted, truth) == pytest.approx(100 / 201, abs=0.01)
+    assert line_discrepancy(None, truth) == 1.0
+    with pytest.raises(ValueError):
+        line_discrepancy(truth, truth, tol_px=-1.0)
+    with pytest.raises(ValueError):
+        line_discrepancy(truth, np.zeros((3, 2)))  # type: ignore[arg-type]
 
 
 def test_discrepancy_rate_is_the_mean_percentage() -> None:
-    x = np.arange(0.0, 100.0)
-    truth = np.stack([x, np.full_like(x, 50.0)], 1)
+    truth = ContourLine([50.0, 50.0], 0.0, length_px=100.0, endpoints_px=[[0.0, 50.0], [100.0, 50.0]])
     good, bad = ContourLine([50.0, 50.0], 0.0), ContourLine([50.0, 80.0], 0.0)
     assert discrepancy_rate([good, bad, None, good], [truth] * 4) == pytest.approx(50.0)
     with pytest.raises(ValueError):

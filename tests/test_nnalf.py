@@ -324,6 +324,16 @@ def test_shipped_checkpoint_is_registered_and_small() -> None:
         Segmenter(load_segmenter(), mode="trace", precision="bf16")
 
 
+def test_memory_layouts_give_the_same_probabilities() -> None:
+    rgb, _, _ = _rendered_ridge()
+    nhwc = Segmenter(load_segmenter(), mode="trace", layout="channels_last").probabilities(rgb)
+    nchw = Segmenter(load_segmenter(), mode="trace", layout="contiguous").probabilities(rgb)
+    assert nhwc.shape == nchw.shape
+    np.testing.assert_allclose(nhwc, nchw, atol=1e-4)
+    with pytest.raises(ValueError, match="layout"):
+        Segmenter(load_segmenter(), mode="eager", layout="nhwc")  # type: ignore[arg-type]
+
+
 def test_shipped_checkpoint_finds_a_rendered_ridge(nnalf: NnalfExtractor) -> None:
     rgb, depth, truth = _rendered_ridge()
     line = nnalf.extract_rgb(rgb)

@@ -13,10 +13,11 @@ import cv2
 import numpy as np
 import pytest
 
+from services import perception_cli
 from services.dataset_io import LABEL_KEYS, DatasetReader, label_path, read_sample
 from services.perception_cli import TABLE_KEYS, add_perception_commands, estimate_background
 from shared.perception.dataset import make_sample
-from shared.perception.extractors import make_extractor
+from shared.perception.extractors import make_extractor, normalise_depth
 from shared.perception.lines import ContourLine, orientation_error_rad
 
 REAL_DIR = Path(__file__).parent / "data" / "gelsight-mini-real"
@@ -178,6 +179,33 @@ def test_eval_extractors_writes_table_one(
     for name in ("table.md", "figure7.png", "figure7_multi_contact.png", "per_frame.csv"):
         assert (out / name).is_file()
     assert run(["eval-extractors", "--dataset", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+
+
+def test_eval_extractors_scores_an_exact_detector_zero(
+    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # An oracle that returns each frame's ground-truth line: zero error and zero discrepancy, while
+    # the crest discrepancy (a detail) keeps the bend of curved contours.
+    truth = {}
+    for sample in DatasetReader(dataset):
+        truth[normalise_depth(sample["depth"]).tobytes()] = sample["line"]
+
+    class Oracle:
+        input_kind = "depth"
+
+        def extract(self, depth_u8: np.ndarray) -> ContourLine | None:
+            return truth[depth_u8.tobytes()]
+
+    monkeypatch.setattr(perception_cli, "_load_extractor", lambda method, threads=None: (Oracle(), ""))
+    table, _ = perception_cli.evaluate_extractors(dataset, tmp_path / "eval", ["ealf"], progress=False)
+    entry = table["all"]["ealf"]
+    assert entry["discrepancy_pct"] == 0.0
+    assert entry["position_rmse_px"] == pytest.approx(0.0, abs=1e-9)
+    assert entry["orientation_rmse_rad"] == pytest.approx(0.0, abs=1e-9)
+    details = json.loads((tmp_path / "eval" / "details.json").read_text())
+    floor = details["ground_truth_line_crest_discrepancy_pct"]["all"]
+    assert details["all"]["ealf"]["crest_discrepancy_pct"] == pytest.approx(floor)
+    assert details["all"]["ealf"]["missed"] == 0
 
 
 def test_background_estimate_is_close_to_the_real_background() -> None:

@@ -22,11 +22,16 @@ ground truth line" (labelled contour pixels). It gives no formula, so we define:
   happened to cover along the line. ``kind="midpoint"`` gives the midpoint distance too.
 - :func:`orientation_error_rad`: the absolute difference of the orientations modulo pi, in
   [0, pi/2].
-- :func:`pixel_discrepancy`: per frame, the share of ground-truth contour pixels farther than a
-  tolerance (default :data:`DISCREPANCY_TOL_PX` = 10 px, about 0.63 mm on the gel, half the width
-  of a typical contact stripe) from the detected (infinite) line; a frame with no detection
-  counts 1. :func:`discrepancy_rate` is Table I's "Discrepancy rate (%)": 100 times its mean over
-  the frames.
+- :func:`line_discrepancy`: per frame, the share of the ground-truth line's pixels (its segment
+  between its endpoints, sampled every pixel) farther than a tolerance (default
+  :data:`DISCREPANCY_TOL_PX` = 10 px, about 0.63 mm on the gel, half the width of a typical
+  contact stripe) from the detected (infinite) line; a frame with no detection counts 1. It is 0
+  for an exact detection on any contour, and it grows with both the offset and the tilt of the
+  detected line over the contour's extent. :func:`discrepancy_rate` is Table I's "Discrepancy rate
+  (%)": 100 times its mean over the frames.
+- :func:`crest_discrepancy`: the same share taken over the labelled crest pixels themselves. On a
+  curved or cornered contour no straight line reaches them all, so it has a floor (the ground-truth
+  line's own, about 30 % on our test split): we report it only as a detail.
 """
 
 from __future__ import annotations
@@ -162,6 +167,20 @@ def fit_line_weighted(points_px: np.ndarray, weights: np.ndarray | None = None) 
     return ContourLine(center_px=center, angle_rad=angle, length_px=t_max - t_min, endpoints_px=ends)
 
 
+def with_extent(line: ContourLine, points_px: np.ndarray) -> ContourLine:
+    """The line with its segment set to the extent of points (N >= 1, [x, y]) projected on it.
+
+    The midpoint stays where it was (the labels store it); the endpoints are the projections'
+    extremes, the length their distance. The dataset stores a ground-truth line as its midpoint
+    and angle, and this gives it back the crest's extent that :func:`line_discrepancy` samples.
+    """
+    pts = _as_points(points_px, "points_px", min_count=1)
+    t = (pts - line.center_px) @ line.direction
+    t_min, t_max = float(t.min()), float(t.max())
+    ends = np.stack([line.center_px + line.direction * t_min, line.center_px + line.direction * t_max])
+    return ContourLine(line.center_px, line.angle_rad, length_px=t_max - t_min, endpoints_px=ends)
+
+
 def crest_depth(depth_m: np.ndarray, u: float, v: float, window_px: int = CREST_WINDOW_PX) -> float | None:
     """Depth [m] of the contour at image point (u, v): the crest of the stripe on that column.
 
@@ -252,17 +271,50 @@ def _contour_points(true_contour: np.ndarray) -> np.ndarray:
     return _as_points(arr, "true_contour", min_count=0)
 
 
-def pixel_discrepancy(
-    line: ContourLine | None, true_contour: np.ndarray, tol_px: float = DISCREPANCY_TOL_PX
-) -> float:
-    """Share in [0, 1] of ground-truth contour pixels farther than ``tol_px`` from the detected line.
-
-    ``true_contour``: the labelled contour pixels, (N, 2) [x, y] or a boolean (H, W) mask. A missed
-    detection (``line`` None) scores 1. Raises ValueError if there are no ground-truth pixels. A
-    detected mask (NNaLF's segmentation) is scored through its line: ``fit_line_weighted`` first.
-    """
+def _check_tol(tol_px: float) -> None:
     if not tol_px >= 0.0:
         raise ValueError(f"tol_px must be >= 0, got {tol_px}")
+
+
+def line_pixels(line: ContourLine) -> np.ndarray:
+    """Points (N, 2) [x, y] every pixel along a line's segment: between its endpoints, else over
+    ``length_px`` centred on its midpoint (the midpoint alone for a zero length)."""
+    if line.endpoints_px is not None:
+        a, b = line.endpoints_px
+    else:
+        half = 0.5 * line.length_px * line.direction
+        a, b = line.center_px - half, line.center_px + half
+    n = max(math.ceil(float(np.linalg.norm(b - a))) + 1, 1)
+    return a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+
+
+def line_discrepancy(
+    line: ContourLine | None, true_line: ContourLine, tol_px: float = DISCREPANCY_TOL_PX
+) -> float:
+    """Share in [0, 1] of the ground-truth line's pixels farther than ``tol_px`` from the detected line.
+
+    The ground-truth line is sampled every pixel along its segment (:func:`line_pixels`); the
+    detected one is taken as infinite. A missed detection (``line`` None) scores 1.
+    """
+    _check_tol(tol_px)
+    if not isinstance(true_line, ContourLine):
+        raise ValueError(f"true_line must be a ContourLine, got {type(true_line).__name__}")
+    if line is None:
+        return 1.0
+    return float(np.mean(line.distance_px(line_pixels(true_line)) > tol_px))
+
+
+def crest_discrepancy(
+    line: ContourLine | None, true_contour: np.ndarray, tol_px: float = DISCREPANCY_TOL_PX
+) -> float:
+    """Share in [0, 1] of labelled contour pixels farther than ``tol_px`` from the detected line.
+
+    ``true_contour``: the labelled crest pixels, (N, 2) [x, y] or a boolean (H, W) mask. A missed
+    detection (``line`` None) scores 1. Raises ValueError if there are no ground-truth pixels. It
+    has a floor on curved contours (see the module docstring); Table I uses
+    :func:`line_discrepancy`.
+    """
+    _check_tol(tol_px)
     pts = _contour_points(true_contour)
     if pts.shape[0] == 0:
         raise ValueError("true_contour holds no contour pixels")
@@ -271,19 +323,15 @@ def pixel_discrepancy(
     return float(np.mean(line.distance_px(pts) > tol_px))
 
 
-#: The name the project brief uses for the per-frame discrepancy.
-discrepancy = pixel_discrepancy
-
-
 def discrepancy_rate(
     lines: Sequence[ContourLine | None],
-    true_contours: Sequence[np.ndarray],
+    true_lines: Sequence[ContourLine],
     tol_px: float = DISCREPANCY_TOL_PX,
 ) -> float:
-    """Table I's discrepancy rate [%]: 100 x the mean :func:`pixel_discrepancy` over the frames."""
-    if len(lines) != len(true_contours):
-        raise ValueError(f"got {len(lines)} lines but {len(true_contours)} ground-truth contours")
+    """Table I's discrepancy rate [%]: 100 x the mean :func:`line_discrepancy` over the frames."""
+    if len(lines) != len(true_lines):
+        raise ValueError(f"got {len(lines)} lines but {len(true_lines)} ground-truth lines")
     if len(lines) == 0:
         raise ValueError("discrepancy_rate needs at least one frame")
-    shares = [pixel_discrepancy(ln, tc, tol_px) for ln, tc in zip(lines, true_contours, strict=True)]
+    shares = [line_discrepancy(ln, tl, tol_px) for ln, tl in zip(lines, true_lines, strict=True)]
     return 100.0 * float(np.mean(shares))

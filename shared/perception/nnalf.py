@@ -71,6 +71,7 @@ DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "nnalf.pt"
 
 InferenceMode = Literal["eager", "trace"]
 Precision = Literal["fp32", "bf16"]
+MemoryLayout = Literal["channels_last", "contiguous"]  # NHWC or NCHW tensors in memory
 Weighting = Literal["probability", "per_length"]
 MIN_MASS_SHARE = 0.25  # a region with less of the largest one's probability mass is not a candidate
 
@@ -364,11 +365,20 @@ def resize_mask(mask: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(m.astype(np.float32), tuple(input_size), interpolation=cv2.INTER_AREA)
 
 
-def to_tensor(images: np.ndarray) -> torch.Tensor:
-    """(N, H, W, 3) or (H, W, 3) uint8 -> (N, 3, H, W) float32 in channels_last memory."""
+def _memory_format(layout: MemoryLayout) -> torch.memory_format:
+    if layout == "channels_last":
+        return torch.channels_last
+    if layout == "contiguous":
+        return torch.contiguous_format
+    raise ValueError(f"layout must be 'channels_last' or 'contiguous', got {layout!r}")
+
+
+def to_tensor(images: np.ndarray, layout: MemoryLayout = "channels_last") -> torch.Tensor:
+    """(N, H, W, 3) or (H, W, 3) uint8 -> (N, 3, H, W) float32, in channels_last (NHWC) memory
+    by default, the images' own order, or contiguous (NCHW)."""
     arr = images[None] if images.ndim == 3 else images
     t = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float()
-    return t.contiguous(memory_format=torch.channels_last)
+    return t.contiguous(memory_format=_memory_format(layout))
 
 
 # --- line from probabilities ---------------------------------------------------------------------
@@ -493,13 +503,19 @@ class Segmenter:
     """Runs a trained :class:`UNetPlusPlus` on sensor frames: RGB in, probabilities out.
 
     ``mode="trace"`` (default) runs a ``torch.jit.trace`` of the model, frozen (batch norms folded
-    into the convolutions) for the configured input size; ``"eager"`` the module itself. Both in
-    channels_last memory under ``torch.inference_mode``; ``precision="bf16"`` (eager only) runs
-    the network (not its fp32 input normalisation) under CPU autocast to bfloat16.
+    into the convolutions) for the configured input size; ``"eager"`` the module itself. Both
+    under ``torch.inference_mode``, with weights and activations in ``layout`` memory
+    (channels_last by default: NHWC, faster on the CPU; "contiguous" is NCHW, the same numbers);
+    ``precision="bf16"`` (eager only) runs the network (not its fp32 input normalisation) under
+    CPU autocast to bfloat16.
     """
 
     def __init__(
-        self, model: UNetPlusPlus, mode: InferenceMode = "trace", precision: Precision = "fp32"
+        self,
+        model: UNetPlusPlus,
+        mode: InferenceMode = "trace",
+        precision: Precision = "fp32",
+        layout: MemoryLayout = "channels_last",
     ) -> None:
         if mode not in ("eager", "trace"):
             raise ValueError(f"mode must be 'eager' or 'trace', got {mode!r}")
@@ -509,14 +525,16 @@ class Segmenter:
             # torch 2.13 on the CPU: tracing under autocast never returns (seen here), and bf16
             # saves nothing at these sizes anyway (the run is op overhead, not arithmetic).
             raise ValueError("precision 'bf16' needs mode 'eager' (a bf16 trace is not supported)")
+        memory_format = _memory_format(layout)
         self.config = model.config
         self.mode = mode
         self.precision = precision
-        model = model.eval().to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self.layout = layout
+        model = model.eval().to(memory_format=memory_format)  # type: ignore[call-overload]
         self._module: Any = model
         if mode == "trace":
             w, h = self.config.input_size
-            example = torch.zeros(1, 3, h, w).contiguous(memory_format=torch.channels_last)
+            example = torch.zeros(1, 3, h, w).contiguous(memory_format=memory_format)
             with torch.no_grad(), warnings.catch_warnings():
                 # torch 2.13 marks TorchScript deprecated (for torch.compile, which needs a C++
                 # toolchain and minutes at start-up); the pinned version traces and freezes fine.
@@ -534,7 +552,7 @@ class Segmenter:
         """Contact probabilities (h, w) float32 at the input size of one RGB frame."""
         small = resize_rgb(rgb, self.config.input_size)
         with torch.inference_mode(), self._autocast():
-            logits = self._module(to_tensor(small))
+            logits = self._module(to_tensor(small, self.layout))
         return torch.sigmoid(logits[0, 0].float()).numpy()
 
 
@@ -596,15 +614,17 @@ def make_nnalf_extractor(
     min_area_px: float = 150.0,
     weighting: Weighting = "per_length",
     precision: Precision = "fp32",
+    layout: MemoryLayout = "channels_last",
 ) -> NnalfExtractor:
     """The registry's factory: the shipped checkpoint (or ``weights``) as an extractor.
 
     ``threads``: if given, ``torch.set_num_threads`` (a process-wide setting, so only on request).
-    The defaults are the measured choices (see the weights' README): traced fp32, per-length weights.
+    The defaults are the measured choices (see the weights' README): traced fp32 in channels_last
+    memory, per-length weights.
     """
     if threads is not None:
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
         torch.set_num_threads(int(threads))
     model = load_segmenter(DEFAULT_WEIGHTS if weights is None else weights)
-    return NnalfExtractor(Segmenter(model, mode, precision), threshold, min_area_px, weighting)
+    return NnalfExtractor(Segmenter(model, mode, precision, layout), threshold, min_area_px, weighting)
