@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from shared.perception import render as render_module
 from shared.perception.render import (
     Bump,
     RenderParams,
@@ -91,6 +92,35 @@ def test_ridge_profiles_plane_and_bumps() -> None:
     dm = ridge_depth_map([], [], K, plane_depth=0.023, bumps=[bump])
     assert dm[int(K.cy), int(K.cx)] == pytest.approx(0.0212, abs=1e-7)
     assert dm[0, 0] == pytest.approx(0.023)
+
+
+def _full_image_ridge(crest: np.ndarray, profile: RidgeProfile, iterations: int = 4) -> np.ndarray:
+    """The fixed point of ridge_depth_map on every pixel, in float64 (no pixel box)."""
+    ax, ay = render_module._pixel_rays(K)
+    lo, hi = float(crest[:, 2].min()), float(crest[:, 2].max()) + profile.height
+    z_eval = np.full(ax.shape, min(max(K.z_rest, lo), hi))
+    for _ in range(iterations):
+        z = render_module._ridge_surface(ax, ay, z_eval, crest, profile, (lo, hi), K.f)
+        z_eval = np.clip(np.where(np.isfinite(z), z, hi), lo, hi)
+    return z
+
+
+@pytest.mark.parametrize(
+    "crest",
+    [
+        np.array([[-0.012, -0.008, 0.0212], [0.012, 0.008, 0.0206]]),  # diagonal, tilted in depth
+        np.array([[-0.004, 0.006, 0.0210], [0.0, 0.0075, 0.0210], [0.005, 0.011, 0.0214]]),  # at the border
+        np.array([[0.001, -0.02, 0.0208], [0.002, 0.02, 0.0208]]),  # vertical, beyond the image
+    ],
+)
+def test_ridge_depth_map_box_and_float32_match_the_full_image(crest: np.ndarray) -> None:
+    profile = RidgeProfile(0.003, 0.005, "rounded", asymmetry=0.2)
+    dm = ridge_depth_map([crest], profile, K).astype(float)
+    ref = _full_image_ridge(crest, profile)
+    assert (np.isfinite(dm) == np.isfinite(ref)).mean() > 0.9995
+    both = np.isfinite(dm) & np.isfinite(ref)
+    assert both.sum() > 200
+    assert np.quantile(np.abs(dm[both] - ref[both]), 0.999) < 1e-6
 
 
 def test_ridge_flat_ends_and_asymmetry() -> None:

@@ -149,6 +149,53 @@ def _sphere_depth(ax: np.ndarray, ay: np.ndarray, centre: np.ndarray, radius: fl
     return np.where(disc >= 0.0, t, np.inf)
 
 
+def _segment_window(
+    a: np.ndarray,
+    b: np.ndarray,
+    reach: float,
+    z_span: tuple[float, float],
+    ray0: tuple[float, float],
+    f_u: float,
+    shape: tuple[int, int],
+) -> tuple[slice, slice] | None:
+    """The pixel box (rows, columns) whose rays pass within ``reach`` of the segment a-b's x-y
+    projection at depths in ``z_span``; ``ray0`` = (X/Z, Y/Z) of pixel (0, 0), ``f_u`` the focal
+    length in pixels. None if the box is empty."""
+    lo, hi = z_span
+    h, w = shape
+    ranges = []
+    for lat_min, lat_max, r0, n in (
+        (min(a[0], b[0]) - reach, max(a[0], b[0]) + reach, ray0[0], w),
+        (min(a[1], b[1]) - reach, max(a[1], b[1]) + reach, ray0[1], h),
+    ):
+        rays = (lat_min / lo, lat_min / hi, lat_max / lo, lat_max / hi)
+        i0 = max(int(np.floor((min(rays) - r0) * f_u)) - 1, 0)
+        i1 = min(int(np.ceil((max(rays) - r0) * f_u)) + 2, n)
+        ranges.append((i0, i1))
+    (u0, u1), (v0, v1) = ranges
+    if u0 >= u1 or v0 >= v1:
+        return None
+    return slice(v0, v1), slice(u0, u1)
+
+
+def _crest_window(
+    crest: np.ndarray, reach: float, z_span: tuple[float, float], k: SensorIntrinsics
+) -> tuple[slice, slice] | None:
+    """The union of the crest's segment windows (:func:`_segment_window`) over the full image."""
+    ray0 = (-k.cx / k.f, -k.cy / k.f)
+    boxes = [
+        _segment_window(crest[i], crest[i + 1], reach, z_span, ray0, k.f, (k.height, k.width))
+        for i in range(len(crest) - 1)
+    ]
+    boxes = [bx for bx in boxes if bx is not None]
+    if not boxes:
+        return None
+    return (
+        slice(min(bx[0].start for bx in boxes), max(bx[0].stop for bx in boxes)),
+        slice(min(bx[1].start for bx in boxes), max(bx[1].stop for bx in boxes)),
+    )
+
+
 def _polyline_nearest(
     ax: np.ndarray,
     ay: np.ndarray,
@@ -157,41 +204,32 @@ def _polyline_nearest(
     reach: float,
     z_span: tuple[float, float],
     flat_ends: bool,
+    f_u: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each ray (ax, ay) at depth z_eval: the lateral distance of its point to the crest
     polyline's x-y projection, its side (+1 left, -1 right) and the crest depth at the nearest
     point (inf where farther than ``reach`` or cut off by a flat end). Each segment is evaluated
-    only on the pixels whose rays pass within ``reach`` of it at depths in ``z_span``."""
-    h, w = ax.shape
-    best = np.full(ax.shape, np.inf)
-    side = np.ones(ax.shape)
-    zc = np.full(ax.shape, np.inf)
-    ax_row, ay_col = ax[0], ay[:, 0]
-    f_u = 1.0 / (ax_row[1] - ax_row[0])  # the focal length, in ray units
-    lo, hi = z_span
+    only on the pixels whose rays pass within ``reach`` of it at depths in ``z_span``. The rays
+    may be any box of the image; ``f_u`` is the focal length in pixels."""
+    dtype = ax.dtype  # float32 from ridge_depth_map: the arrays' dtype throughout (scalars are floats)
+    best = np.full(ax.shape, np.inf, dtype)
+    side = np.ones(ax.shape, dtype)
+    zc = np.full(ax.shape, np.inf, dtype)
+    plus, minus = np.ones((), dtype), -np.ones((), dtype)
+    ray0 = (float(ax[0, 0]), float(ay[0, 0]))
     n_seg = len(crest) - 1
     for i in range(n_seg):
         a, b = crest[i], crest[i + 1]
-        dx, dy = b[0] - a[0], b[1] - a[1]
+        a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+        dx, dy, dz = float(b[0]) - a0, float(b[1]) - a1, float(b[2]) - a2
         l2 = dx * dx + dy * dy
         if l2 <= 1e-18:
             continue
-        # Pixel window: the segment's lateral box grown by the reach, seen from depths lo..hi.
-        ranges = []
-        for lat_min, lat_max, ray0, n in (
-            (min(a[0], b[0]) - reach, max(a[0], b[0]) + reach, ax_row[0], w),
-            (min(a[1], b[1]) - reach, max(a[1], b[1]) + reach, ay_col[0], h),
-        ):
-            rays = (lat_min / lo, lat_min / hi, lat_max / lo, lat_max / hi)
-            i0 = max(int(np.floor((min(rays) - ray0) * f_u)) - 1, 0)
-            i1 = min(int(np.ceil((max(rays) - ray0) * f_u)) + 2, n)
-            ranges.append((i0, i1))
-        (u0, u1), (v0, v1) = ranges
-        if u0 >= u1 or v0 >= v1:
+        win = _segment_window(a, b, reach, z_span, ray0, f_u, ax.shape)
+        if win is None:
             continue
-        win = (slice(v0, v1), slice(u0, u1))
         ze = z_eval[win]
-        px, py = ax[win] * ze - a[0], ay[win] * ze - a[1]
+        px, py = ax[win] * ze - a0, ay[win] * ze - a1
         t = (px * dx + py * dy) / l2
         tc = np.clip(t, 0.0, 1.0)
         ex, ey = px - tc * dx, py - tc * dy
@@ -203,8 +241,8 @@ def _polyline_nearest(
         closer = dist < best[win]
         best[win] = np.where(closer, dist, best[win])
         # In image coordinates (v down), a positive cross product is the left of the direction.
-        side[win] = np.where(closer, np.where(dx * py - dy * px >= 0.0, 1.0, -1.0), side[win])
-        zc[win] = np.where(closer, a[2] + tc * (b[2] - a[2]), zc[win])
+        side[win] = np.where(closer, np.where(dx * py - dy * px >= 0.0, plus, minus), side[win])
+        zc[win] = np.where(closer, a2 + tc * dz, zc[win])
     return best, side, zc
 
 
@@ -215,15 +253,23 @@ def _ridge_surface(
     crest: np.ndarray,
     profile: RidgeProfile,
     z_span: tuple[float, float],
+    f_u: float,
 ) -> np.ndarray:
     """Depth of a ridge's surface at the lateral points where the rays cross depth z_eval."""
-    reach = 0.5 * profile.width * (1.0 + abs(profile.asymmetry))
-    dist, side, zc = _polyline_nearest(ax, ay, z_eval, crest, reach, z_span, profile.end_caps == "flat")
-    half = 0.5 * profile.width * np.where(side > 0.0, 1.0 + profile.asymmetry, 1.0 - profile.asymmetry)
-    rho = dist / half
+    reach = _ridge_reach(profile)
+    dist, side, zc = _polyline_nearest(ax, ay, z_eval, crest, reach, z_span, profile.end_caps == "flat", f_u)
+    left, right = (
+        np.asarray(0.5 * profile.width * (1.0 + s * profile.asymmetry), dist.dtype) for s in (1, -1)
+    )
+    rho = dist / np.where(side > 0.0, left, right)
     with np.errstate(invalid="ignore"):
         z = zc + profile.height * (1.0 - profile.shape_fn(rho))
     return np.where(rho < 1.0, z, np.inf)
+
+
+def _ridge_reach(profile: RidgeProfile) -> float:
+    """The largest lateral distance [m] from the crest at which the ridge has a surface."""
+    return 0.5 * profile.width * (1.0 + abs(profile.asymmetry))
 
 
 def _as_crest(points: np.ndarray) -> np.ndarray:
@@ -283,13 +329,19 @@ def ridge_depth_map(
         surface = np.minimum(surface, _sphere_depth(ax, ay, centre, b.radius))
     for crest, profile in zip(crests, profile_list, strict=True):
         lo, hi = float(crest[:, 2].min()), float(crest[:, 2].max()) + profile.height
-        z_eval = np.full(ax.shape, min(max(k.z_rest, lo), hi))
+        # Only the rays that can meet the ridge at a depth in its span: the same numbers, fewer pixels.
+        box = _crest_window(crest, _ridge_reach(profile), (lo, hi), k)
+        if box is None:
+            continue
+        # float32: 1e-9 m resolution at these depths, the map's own, at half the memory traffic.
+        bx, by = ax[box].astype(np.float32), ay[box].astype(np.float32)
+        z_eval = np.full(bx.shape, min(max(k.z_rest, lo), hi), np.float32)
         z = z_eval
         for _ in range(iterations):
-            z = _ridge_surface(ax, ay, z_eval, crest, profile, (lo, hi))
+            z = _ridge_surface(bx, by, z_eval, crest, profile, (lo, hi), k.f)
             # Where a ray misses the ridge, keep evaluating near the base; clip to the ridge's span.
             z_eval = np.clip(np.where(np.isfinite(z), z, hi), lo, hi)
-        surface = np.minimum(surface, z)
+        surface[box] = np.minimum(surface[box], z)
     return surface.astype(np.float32)
 
 
