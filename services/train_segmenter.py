@@ -291,6 +291,12 @@ def line_metrics(
         "orientation_rmse_rad": ori_rmse,
         "orientation_std_rad": ori_std,
         "discrepancy_pct": 100.0 * float(np.mean(disc)) if disc else None,
+        # The RMSE is dominated by the rare frame where the wrong contour is picked: the quantiles
+        # show the typical error apart.
+        "position_median_px": float(np.median(pos)) if pos else None,
+        "position_p95_px": float(np.percentile(pos, 95)) if pos else None,
+        "orientation_median_rad": float(np.median(ori)) if ori else None,
+        "orientation_p95_rad": float(np.percentile(ori, 95)) if ori else None,
         "with_contour": with_contour,
         "missed": missed,
         "false_detections": int(false),

@@ -199,6 +199,35 @@ def test_training_steps_lower_the_loss() -> None:
     assert np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3])
 
 
+def test_line_metrics_counts_misses_false_detections_and_quantiles() -> None:
+    ends = [[0.0, 100.0], [200.0, 100.0]]
+    truth = ContourLine([100.0, 100.0], 0.0, length_px=200.0, endpoints_px=ends)
+    n = 5
+    data = ts.SplitArrays(
+        Path("."),
+        [str(i) for i in range(n)],
+        np.zeros((n, 4, 4, 3), np.uint8),
+        np.zeros((n, 4, 4), np.uint8),
+        [truth, truth, truth, truth, None],
+        np.array([False, True, False, True, False]),
+        (W, H),
+    )
+    lines = [
+        ContourLine([100.0, 102.0], 0.0),  # 2 px off, inside the tolerance
+        ContourLine([100.0, 130.0], 0.0),  # 30 px off: every pixel a discrepancy
+        None,  # missed
+        ContourLine([100.0, 100.0], 0.0),
+        ContourLine([10.0, 10.0], 0.0),  # on the no-contact frame: a false detection
+    ]
+    m = ts.line_metrics(lines, data)
+    assert (m["with_contour"], m["missed"], m["false_detections"], m["frames"]) == (4, 1, 1, 5)
+    assert m["position_rmse_px"] == pytest.approx(math.sqrt((4 + 900) / 3))
+    assert m["position_median_px"] == pytest.approx(2.0)
+    assert m["discrepancy_pct"] == pytest.approx(50.0)  # (0 + 1 + 1 + 0) / 4
+    multi = ts.line_metrics(lines, data, data.multi_contact)
+    assert multi["with_contour"] == 2 and multi["position_median_px"] == pytest.approx(15.0)
+
+
 def test_augment_flips_image_and_mask_together() -> None:
     images = torch.zeros(8, 3, 48, 64)
     images[:, :, :, :8] = 200.0  # bright left edge
