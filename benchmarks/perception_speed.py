@@ -6,9 +6,10 @@ into the gel's deformation, shading, blur and noise (``TactileRenderer.render``)
 time of a frame over ``--render-frames`` poses. Then it makes ``--frames`` labelled frames of the
 training distribution (``make_sample``: the scene with distractors, the frame and the labels,
 which render the target alone again; ``labelled_sample_fps`` is their rate) and times each
-extractor on them, ``--repeats`` calls cycling over the frames after a warm-up: the classical
-methods on the normalised depth label (``normalise_depth``, not timed), NNaLF on the RGB image
-with 2 torch threads (the 2-core budget). Prints one JSON line::
+extractor on them, from its input image to the features (the line, then s1, s2 and xi by
+``line_to_features`` with the depth label), ``--repeats`` calls cycling over the frames after a
+warm-up: the classical methods on the normalised depth label (``normalise_depth``, not timed),
+NNaLF on the RGB image with 2 torch threads (the 2-core budget). Prints one JSON line::
 
     {"nnalf_ms": {"median", "p99"} | null, "ealf_ms": ..., "eaef_ms": ..., "caef_ms": ...,
      "render_fps": ..., "labelled_sample_fps": ..., "frames": ..., "repeats": ..., "threads": {...}}
@@ -29,7 +30,8 @@ import numpy as np
 import torch
 
 from shared.perception.dataset import make_sample
-from shared.perception.extractors import make_extractor, normalise_depth
+from shared.perception.extractors import Extractor, make_extractor, normalise_depth
+from shared.perception.lines import line_to_features
 from shared.perception.render import RidgeProfile, TactileRenderer, ridge_depth_map
 from shared.tactile_model import SensorIntrinsics, TactileModel
 
@@ -87,13 +89,17 @@ def main() -> None:
             report[f"{name}_ms"] = None
             continue
         images = rgb if getattr(extractor, "input_kind", "depth") == "rgb" else depth_u8
+
+        def to_features(i: int, extractor: Extractor = extractor, images: list = images) -> object:
+            line = extractor.extract(images[i])
+            return None if line is None else line_to_features(line, samples[i].depth, model)
+
         for i in range(min(10, len(images))):  # warm-up (a traced network compiles on first use)
-            extractor.extract(images[i])
+            to_features(i)
         times = []
-        for i in range(args.repeats):
-            img = images[i % len(images)]
+        for r in range(args.repeats):
             t1 = time.perf_counter()
-            extractor.extract(img)
+            to_features(r % len(images))
             times.append((time.perf_counter() - t1) * 1e3)
         report[f"{name}_ms"] = {
             "median": round(float(np.median(times)), 3),
