@@ -239,7 +239,10 @@ def test_registry_and_factory() -> None:
 
 # --- real GelSight Mini frames (RGB only) ----------------------------------------------------------
 
-# Orientation of the cube edge in each frame [rad], read off the images by eye (they are unlabelled).
+# Orientation [rad] of the contact stripe in each frame, read off the images by eye (they are
+# unlabelled): the axis of the colour-change footprint, which is what the pseudo-depth below shows.
+# In edge_30 the cube's edge itself (the crest) leans the other way, to 1.62 rad: the depth
+# reconstructed from RGB puts it there for every method (tests/test_perception_cli.py).
 REAL_EDGE_ANGLES = {"edge_25": 0.11, "edge_30": 1.53, "edge_35": 0.08, "edge_40": 0.0, "edge_45": -0.015}
 
 

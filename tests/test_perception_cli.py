@@ -144,6 +144,20 @@ def test_extract_reports_a_malformed_file_and_goes_on(
     assert len(lines) == 2 and "error" in lines[0] and "contour at" in lines[1]
 
 
+@pytest.mark.parametrize("method", CLASSICAL)
+def test_extract_finds_the_tilted_crest_of_edge_30(method: str, capsys: pytest.CaptureFixture[str]) -> None:
+    # From the RGB frame and its background, through the depth-from-RGB model: the crest of the
+    # cube edge in edge_30, 1.615 rad (tests/test_nnalf.py measures it from the green channel).
+    image = REAL_DIR / "edge_30_unlabeled.png"
+    background = str(REAL_DIR / "background.png")
+    rc = run(["extract", "--method", method, "--background", background, "--json", str(image)])
+    assert rc == 0
+    result = json.loads(capsys.readouterr().out)[0]
+    assert result["contact"] is True
+    line = ContourLine(result["center_px"], result["angle_rad"])
+    assert orientation_error_rad(line, ContourLine([0.0, 0.0], 1.615)) < 0.06
+
+
 def test_extract_nnalf_says_when_it_is_not_available(capsys: pytest.CaptureFixture[str]) -> None:
     try:
         make_extractor("nnalf")
