@@ -6,7 +6,8 @@ by frame on a `vbt dataset make` folder (RGB in, line out, as ``vbt eval-extract
 prints one JSON line: the mean IoU of the segmentation (at the network's size) and Table I's
 numbers (position and orientation RMSE and STD over the detected frames, discrepancy rate with a
 missed frame counting 100 %, missed and false detections), overall and on the multi-contact
-frames. Run: ``.venv/bin/python benchmarks/nnalf_variants.py --data DIR CKPT ...``.
+frames. Run: ``.venv/bin/python benchmarks/nnalf_variants.py --data DIR [--modes trace-fp32 ...] -- CKPT ...``
+(the ``--`` ends the list of modes).
 """
 
 from __future__ import annotations
