@@ -63,11 +63,9 @@ from shared.perception.extractors import Extractor, make_extractor, normalise_de
 from shared.perception.lines import (
     ContourLine,
     crest_discrepancy,
-    discrepancy_rate,
-    line_discrepancy,
     line_to_features,
-    orientation_error_rad,
-    position_error_px,
+    score_frame,
+    table_one,
 )
 from shared.perception.render import TactileRenderer, calibration_presses
 from shared.tactile_model import FEATURE_NAMES, SensorIntrinsics, TactileModel
@@ -389,42 +387,20 @@ def cmd_extract(args: argparse.Namespace) -> int:
 # --- vbt eval-extractors ----------------------------------------------------------------------------
 
 
-def _stats(errors: list[float]) -> tuple[float | None, float | None]:
-    if not errors:
-        return None, None
-    e = np.asarray(errors, dtype=float)
-    return float(np.sqrt(np.mean(e * e))), float(np.std(e))
-
-
-def _subset_metrics(rows: list[dict[str, Any]], true_lines: dict[str, ContourLine]) -> dict[str, Any]:
+def _subset_metrics(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Table I's numbers (and the details) of one method over the frames ``rows``."""
-    with_contour = [r for r in rows if r["has_contour"]]
-    detected = [r for r in with_contour if r["detected"]]
-    pos_rmse, pos_std = _stats([r["position_error_px"] for r in detected])
-    ori_rmse, ori_std = _stats([r["orientation_error_rad"] for r in detected])
-    lines = [r["line"] for r in with_contour]
-    disc = discrepancy_rate(lines, [true_lines[r["id"]] for r in with_contour]) if with_contour else None
-    crest = [r["crest_discrepancy"] for r in with_contour]
+    numbers = table_one([r["score"] for r in rows])
+    crest = [r["crest_discrepancy"] for r in rows if r["score"].has_contour]
     times = np.array([r["time_ms"] for r in rows], dtype=float)
-    table = {
-        "position_rmse_px": pos_rmse,
-        "position_std_px": pos_std,
-        "orientation_rmse_rad": ori_rmse,
-        "orientation_std_rad": ori_std,
-        "discrepancy_pct": disc,
-        "time_ms": float(times.mean()) if len(times) else None,
-    }
-    details = {
-        "frames": len(rows),
-        "with_contour": len(with_contour),
-        "detected": len(detected),
-        "missed": len(with_contour) - len(detected),
-        "false_detections": sum(1 for r in rows if not r["has_contour"] and r["detected"]),
-        "no_contact_frames": sum(1 for r in rows if not r["has_contour"]),
-        "time_std_ms": float(times.std()) if len(times) else None,
-        "time_p99_ms": float(np.percentile(times, 99)) if len(times) else None,
-        "crest_discrepancy_pct": 100.0 * float(np.mean(crest)) if crest else None,
-    }
+    table = {key: numbers[key] for key in TABLE_KEYS if key != "time_ms"}
+    table["time_ms"] = float(times.mean()) if len(times) else None
+    details = {key: value for key, value in numbers.items() if key not in table}
+    details.update(
+        no_contact_frames=sum(1 for r in rows if not r["score"].has_contour),
+        time_std_ms=float(times.std()) if len(times) else None,
+        time_p99_ms=float(np.percentile(times, 99)) if len(times) else None,
+        crest_discrepancy_pct=100.0 * float(np.mean(crest)) if crest else None,
+    )
     return {"table": table, "details": details}
 
 
@@ -476,8 +452,11 @@ def _box_plots(rows: dict[str, list[dict[str, Any]]], methods: Sequence[str], pa
     import matplotlib.pyplot as plt
 
     names = [m for m in methods if m in rows]
-    pos = [[r["position_error_px"] for r in rows[m] if r["has_contour"] and r["detected"]] for m in names]
-    ori = [[r["orientation_error_rad"] for r in rows[m] if r["has_contour"] and r["detected"]] for m in names]
+    found = {
+        m: [r["score"] for r in rows[m] if r["score"].has_contour and r["score"].detected] for m in names
+    }
+    pos = [[sc.position_px for sc in found[m]] for m in names]
+    ori = [[sc.orientation_rad for sc in found[m]] for m in names]
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.8))
     for ax, data, label in ((axes[0], pos, "position error [px]"), (axes[1], ori, "orientation error [rad]")):
         shown = [d if d else [np.nan] for d in data]
@@ -515,9 +494,8 @@ def evaluate_extractors(
     for sample in tqdm(reader, total=len(reader), desc="eval-extractors", unit="img", disable=not progress):
         sid = sample["id"]
         true_line: ContourLine | None = sample["line"]
-        has_contour = true_line is not None and len(sample["contour_px"]) > 0
         contours[sid] = sample["contour_px"]
-        if has_contour:
+        if true_line is not None:  # read_sample gives a line only with crest pixels
             true_lines[sid] = true_line
         if sample["multi_contact"]:
             multi.add(sid)
@@ -527,24 +505,15 @@ def evaluate_extractors(
             t0 = time.perf_counter()
             line = ex.extract(image)
             elapsed = (time.perf_counter() - t0) * 1e3
-            row: dict[str, Any] = {
-                "id": sid,
-                "has_contour": has_contour,
-                "detected": line is not None,
-                "line": line,
-                "time_ms": elapsed,
-                "position_error_px": math.nan,
-                "orientation_error_rad": math.nan,
-                "discrepancy": math.nan,
-                "crest_discrepancy": math.nan,
-            }
-            if has_contour and line is not None and true_line is not None:
-                row["position_error_px"] = position_error_px(line, true_line)
-                row["orientation_error_rad"] = orientation_error_rad(line, true_line)
-            if has_contour and true_line is not None:
-                row["discrepancy"] = line_discrepancy(line, true_line)
-                row["crest_discrepancy"] = crest_discrepancy(line, sample["contour_px"])
-            rows[m].append(row)
+            crest = math.nan if true_line is None else crest_discrepancy(line, sample["contour_px"])
+            rows[m].append(
+                {
+                    "id": sid,
+                    "score": score_frame(line, true_line),
+                    "time_ms": elapsed,
+                    "crest_discrepancy": crest,
+                }
+            )
     table: dict[str, Any] = {"all": {}, "multi_contact": {}}
     details: dict[str, Any] = {"all": {}, "multi_contact": {}}
     for m in methods:
@@ -554,7 +523,7 @@ def evaluate_extractors(
                 details[subset][m] = {"unavailable": reasons[m]}
                 continue
             chosen = rows[m] if subset == "all" else [r for r in rows[m] if r["id"] in multi]
-            metrics = _subset_metrics(chosen, true_lines)
+            metrics = _subset_metrics(chosen)
             table[subset][m] = metrics["table"]
             details[subset][m] = metrics["details"]
     # The crest discrepancy of the ground-truth line itself: the floor that a curved or cornered
@@ -585,10 +554,11 @@ def evaluate_extractors(
         )
         for m, method_rows in rows.items():
             for r in method_rows:
+                sc = r["score"]
                 writer.writerow(
                     [
-                        *(r["id"], m, r["id"] in multi, r["has_contour"], r["detected"]),
-                        *(r["position_error_px"], r["orientation_error_rad"], r["discrepancy"]),
+                        *(r["id"], m, r["id"] in multi, sc.has_contour, sc.detected),
+                        *(sc.position_px, sc.orientation_rad, sc.discrepancy),
                         r["crest_discrepancy"],
                         round(r["time_ms"], 4),
                     ]

@@ -51,12 +51,7 @@ import numpy as np
 from tqdm import tqdm
 
 from services.dataset_io import DatasetReader, ground_truth_line, image_path, label_path
-from shared.perception.lines import (
-    ContourLine,
-    line_discrepancy,
-    orientation_error_rad,
-    position_error_px,
-)
+from shared.perception.lines import ContourLine, score_frame, table_one
 
 if TYPE_CHECKING:
     import torch
@@ -255,53 +250,15 @@ def predict(model: UNetPlusPlus, data: SplitArrays, device: torch.device, batch:
     return out
 
 
-def _rmse_std(errors: list[float]) -> tuple[float | None, float | None]:
-    if not errors:
-        return None, None
-    e = np.asarray(errors, float)
-    return float(np.sqrt(np.mean(e * e))), float(np.std(e))
-
-
 def line_metrics(
     lines: Sequence[ContourLine | None],
     data: SplitArrays,
     subset: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Table I's numbers of detected lines against a split's labels (as `vbt eval-extractors`)."""
-    chosen = np.arange(len(data)) if subset is None else np.flatnonzero(subset)
-    pos, ori, disc = [], [], []
-    missed = false = with_contour = 0
-    for i in chosen:
-        truth, line = data.lines[i], lines[i]
-        if truth is None:
-            false += line is not None
-            continue
-        with_contour += 1
-        disc.append(line_discrepancy(line, truth))
-        if line is None:
-            missed += 1
-            continue
-        pos.append(position_error_px(line, truth))
-        ori.append(orientation_error_rad(line, truth))
-    pos_rmse, pos_std = _rmse_std(pos)
-    ori_rmse, ori_std = _rmse_std(ori)
-    return {
-        "position_rmse_px": pos_rmse,
-        "position_std_px": pos_std,
-        "orientation_rmse_rad": ori_rmse,
-        "orientation_std_rad": ori_std,
-        "discrepancy_pct": 100.0 * float(np.mean(disc)) if disc else None,
-        # The RMSE is dominated by the rare frame where the wrong contour is picked: the quantiles
-        # show the typical error apart.
-        "position_median_px": float(np.median(pos)) if pos else None,
-        "position_p95_px": float(np.percentile(pos, 95)) if pos else None,
-        "orientation_median_rad": float(np.median(ori)) if ori else None,
-        "orientation_p95_rad": float(np.percentile(ori, 95)) if ori else None,
-        "with_contour": with_contour,
-        "missed": missed,
-        "false_detections": int(false),
-        "frames": len(chosen),
-    }
+    """Table I's numbers of detected lines against a split's labels (``table_one``, as
+    `vbt eval-extractors`), over the frames of the boolean ``subset`` (default: all)."""
+    chosen = range(len(data)) if subset is None else np.flatnonzero(subset)
+    return table_one([score_frame(lines[i], data.lines[i]) for i in chosen])
 
 
 def mean_iou(prob: np.ndarray, data: SplitArrays) -> float:

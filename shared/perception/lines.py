@@ -32,6 +32,9 @@ ground truth line" (labelled contour pixels). It gives no formula, so we define:
 - :func:`crest_discrepancy`: the same share taken over the labelled crest pixels themselves. On a
   curved or cornered contour no straight line reaches them all, so it has a floor (the ground-truth
   line's own, about 30 % on our test split): we report it only as a detail.
+- :func:`score_frame` gives one frame's errors (:class:`FrameScore`), :func:`table_one` a set of
+  frames' Table I numbers: the one definition `vbt eval-extractors` and the segmenter's
+  validation share.
 """
 
 from __future__ import annotations
@@ -335,3 +338,66 @@ def discrepancy_rate(
         raise ValueError("discrepancy_rate needs at least one frame")
     shares = [line_discrepancy(ln, tl, tol_px) for ln, tl in zip(lines, true_lines, strict=True)]
     return 100.0 * float(np.mean(shares))
+
+
+@dataclass(frozen=True)
+class FrameScore:
+    """One frame's Table I errors. ``has_contour``: the frame has a true line; ``detected``: the
+    extractor gave a line. ``position_px`` and ``orientation_rad`` are NaN unless both;
+    ``discrepancy`` (:func:`line_discrepancy`, 1 for a miss) is NaN without a true line."""
+
+    has_contour: bool
+    detected: bool
+    position_px: float = math.nan
+    orientation_rad: float = math.nan
+    discrepancy: float = math.nan
+
+
+def score_frame(
+    line: ContourLine | None, true_line: ContourLine | None, tol_px: float = DISCREPANCY_TOL_PX
+) -> FrameScore:
+    """The errors of a detected line (None: no detection) against the true one (None: no contour)."""
+    if true_line is None:
+        return FrameScore(has_contour=False, detected=line is not None)
+    discrepancy = line_discrepancy(line, true_line, tol_px)
+    if line is None:
+        return FrameScore(has_contour=True, detected=False, discrepancy=discrepancy)
+    return FrameScore(
+        True, True, position_error_px(line, true_line), orientation_error_rad(line, true_line), discrepancy
+    )
+
+
+def _rmse_std(errors: list[float]) -> tuple[float | None, float | None]:
+    if not errors:
+        return None, None
+    e = np.asarray(errors, dtype=float)
+    return float(np.sqrt(np.mean(e * e))), float(np.std(e))
+
+
+def table_one(scores: Sequence[FrameScore]) -> dict[str, float | int | None]:
+    """Table I's numbers over frames: position and orientation RMSE and STD over the detected frames
+    with a contour, the discrepancy rate [%] over the frames with a contour (a miss counts 100 %),
+    the errors' median and 95th percentile (the RMSE is dominated by the rare frame where the wrong
+    contour is picked), and the counts. None where no frame qualifies."""
+    found = [sc for sc in scores if sc.has_contour and sc.detected]
+    pos = [sc.position_px for sc in found]
+    ori = [sc.orientation_rad for sc in found]
+    disc = [sc.discrepancy for sc in scores if sc.has_contour]
+    pos_rmse, pos_std = _rmse_std(pos)
+    ori_rmse, ori_std = _rmse_std(ori)
+    return {
+        "position_rmse_px": pos_rmse,
+        "position_std_px": pos_std,
+        "orientation_rmse_rad": ori_rmse,
+        "orientation_std_rad": ori_std,
+        "discrepancy_pct": 100.0 * float(np.mean(disc)) if disc else None,
+        "position_median_px": float(np.median(pos)) if pos else None,
+        "position_p95_px": float(np.percentile(pos, 95)) if pos else None,
+        "orientation_median_rad": float(np.median(ori)) if ori else None,
+        "orientation_p95_rad": float(np.percentile(ori, 95)) if ori else None,
+        "frames": len(scores),
+        "with_contour": len(disc),
+        "detected": len(found),
+        "missed": len(disc) - len(found),
+        "false_detections": sum(1 for sc in scores if not sc.has_contour and sc.detected),
+    }
