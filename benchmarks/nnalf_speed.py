@@ -12,6 +12,7 @@ the test-style renderer. Run: ``.venv/bin/python benchmarks/nnalf_speed.py [--th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -25,6 +26,7 @@ from shared.perception.nnalf import (
     DEFAULT_WEIGHTS,
     NnalfExtractor,
     Segmenter,
+    UNetPlusPlus,
     load_segmenter,
     parameter_count,
 )
@@ -63,20 +65,38 @@ def main() -> None:
     parser.add_argument("checkpoints", nargs="*", default=[str(DEFAULT_WEIGHTS)])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=100)
+    parser.add_argument(
+        "--input-size",
+        nargs=2,
+        type=int,
+        metavar=("W", "H"),
+        help="run each checkpoint's weights at another input size (timing an untrained size: the "
+        "network alone is meaningful, its line fit of an untrained segmentation is not)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(1)
     frames = _frames(8)
     model_k = TactileModel()
-    for ckpt in args.checkpoints:
+
+    def load(ckpt: str) -> UNetPlusPlus:
         model = load_segmenter(ckpt)
+        if args.input_size is None:
+            return model
+        config = dataclasses.replace(model.config, input_size=tuple(args.input_size))
+        resized = UNetPlusPlus(config)  # the same weights: the input size changes no parameter
+        resized.load_state_dict(model.state_dict())
+        return resized.eval()
+
+    for ckpt in args.checkpoints:
+        model = load(ckpt)
         choices = [
             *(("eager", "fp32", "channels_last"), ("eager", "bf16", "channels_last")),
             *(("trace", "fp32", "channels_last"), ("eager", "fp32", "contiguous")),
             ("trace", "fp32", "contiguous"),
         ]
         for mode, precision, layout in choices:
-            seg = Segmenter(load_segmenter(ckpt), mode, precision, layout)  # type: ignore[arg-type]
+            seg = Segmenter(load(ckpt), mode, precision, layout)  # type: ignore[arg-type]
             ex = NnalfExtractor(seg)
             row: dict[str, object] = {
                 "checkpoint": Path(ckpt).name,

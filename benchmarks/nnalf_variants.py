@@ -7,7 +7,8 @@ prints one JSON line: the mean IoU of the segmentation (at the network's size) a
 numbers (position and orientation RMSE and STD over the detected frames, discrepancy rate with a
 missed frame counting 100 %, missed and false detections), overall and on the multi-contact
 frames. Run: ``.venv/bin/python benchmarks/nnalf_variants.py --data DIR [--modes trace-fp32 ...] -- CKPT ...``
-(the ``--`` ends the list of modes).
+(the ``--`` ends the list of modes). ``--mask-fit-sizes W H ...`` adds, per size, the same
+numbers of the line fitted to the ground-truth masks area-resized to it.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from shared.perception.nnalf import (
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoints", nargs="+")
+    parser.add_argument("checkpoints", nargs="*")
     parser.add_argument("--data", required=True)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument(
@@ -45,7 +46,20 @@ def main() -> None:
         "--weightings", nargs="+", default=["per_length"], choices=["per_length", "probability"]
     )
     parser.add_argument("--limit", type=int, default=None)
+    parser.add_argument(
+        "--mask-fit-sizes",
+        nargs="+",
+        type=int,
+        default=[],
+        metavar="W H",
+        help="also fit the line to the ground-truth masks area-resized to each W H (the floor the "
+        "input size puts under the line fit)",
+    )
     args = parser.parse_args()
+    if not args.checkpoints and not args.mask_fit_sizes:
+        parser.error("give checkpoints, --mask-fit-sizes, or both")
+    if len(args.mask_fit_sizes) % 2:
+        parser.error("--mask-fit-sizes takes pairs W H")
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(1)
     for ckpt in args.checkpoints:
@@ -79,6 +93,17 @@ def main() -> None:
                     "multi_contact": line_metrics(lines, data, data.multi_contact),
                 }
                 print(json.dumps(row), flush=True)
+    sizes = list(zip(args.mask_fit_sizes[0::2], args.mask_fit_sizes[1::2], strict=True))
+    for size in sizes:
+        data = load_split(args.data, size, args.limit, progress=False)
+        lines = [line_from_probability(m / 255.0, data.image_size) for m in data.masks]
+        row = {
+            "ground_truth_masks_at": list(size),
+            "dataset": str(args.data),
+            "all": line_metrics(lines, data),
+            "multi_contact": line_metrics(lines, data, data.multi_contact),
+        }
+        print(json.dumps(row), flush=True)
 
 
 if __name__ == "__main__":
