@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from shared.closed_loop import ClosedLoopTrial, TrialSetup
 from shared.controllers import ControlOutput, make_controller
-from shared.scenarios import load_scenario
+from shared.sim.scenarios import load_scenario
 from shared.tactile_model import TactileModel
 
 

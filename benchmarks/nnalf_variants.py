@@ -20,8 +20,8 @@ import cv2
 import numpy as np
 import torch
 
-from services.dataset_io import image_path
-from services.train_segmenter import line_metrics, load_split, mean_iou
+from services.tools.dataset_io import image_path
+from services.tools.train_segmenter import line_metrics, load_split, mean_iou
 from shared.perception.nnalf import (
     NnalfExtractor,
     Segmenter,

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from services.perception_cli import add_perception_commands
-from services.tune import load_tuned_overrides, tune
+from services.tools.perception_cli import add_perception_commands
+from services.tools.tune import load_tuned_overrides, tune
 from shared.closed_loop import ClosedLoopTrial, TrialResult, TrialSetup
 from shared.controllers import CONTROLLERS
-from shared.scenarios import list_scenarios, load_scenario
+from shared.sim.scenarios import list_scenarios, load_scenario
 from shared.tactile_model import FEATURE_NAMES, TactileModel
 
 
@@ -102,7 +102,7 @@ def run_trials(
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from services.figures import write_trial_figures
+    from services.tools.figures import write_trial_figures
 
     try:
         results = run_trials(args.scenario, args.controller, args.trials, args.vmax, args.seed)
@@ -136,7 +136,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def cmd_experiments(args: argparse.Namespace) -> int:
-    from services.experiments import EXPERIMENTS, run_experiments
+    from services.tools.experiments import EXPERIMENTS, run_experiments
 
     names = args.only or list(EXPERIMENTS)
     unknown = sorted(set(names) - set(EXPERIMENTS))

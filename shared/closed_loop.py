@@ -15,16 +15,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.arm_sim import ArmSimConfig, Push, SimulatedArm
 from shared.controllers import ControlStatus, make_controller
 from shared.estimator import EKFConfig, FeatureEKF
 from shared.kinematics import Gen3Kinematics
-from shared.measurement_sim import FeatureMeasurement, FeatureSensorSim
-from shared.metrics import TrialMetrics, trial_metrics
 from shared.safety import SafetyConfig, SafetyMonitor, SafetyState
-from shared.scenarios import Scenario
+from shared.sim.arm_sim import ArmSimConfig, Push, SimulatedArm
+from shared.sim.measurement_sim import FeatureMeasurement, FeatureSensorSim
+from shared.sim.metrics import TrialMetrics, trial_metrics
+from shared.sim.scenarios import Scenario
+from shared.sim.touch_world import TouchReading, TouchWorld
 from shared.tactile_model import XI, TactileModel
-from shared.touch_world import TouchReading, TouchWorld
 
 CONTROL_RATE_HZ = 50.0
 ARM_RATE_HZ = 250.0  # joint-velocity integration (the arm's midpoint rule is second order)

@@ -151,7 +151,7 @@ class EKFConfig:
     maps point noise into xi through dE/ds and ``B = dx_next/dnu`` of the RK4 step (so
     ``B / h`` is the continuous input Jacobian).
 
-    Measurement noise ``R`` (6 x 6) models a line extractor (as ``shared.measurement_sim``
+    Measurement noise ``R`` (6 x 6) models a line extractor (as ``shared.sim.measurement_sim``
     corrupts the points): the fitted line is offset perpendicular to itself
     (``meas_std_offset_px``), which moves both points' v by ``offset / cos(theta)``, and rotated
     about the columns' midpoint (``meas_std_orientation_rad``), which moves them apart by
@@ -179,7 +179,7 @@ class EKFConfig:
     meas_std_u_px: float = 0.5
     meas_std_offset_px: float = 10.4  # the paper's NNaLF position error (Table I)
     meas_std_v_point_px: float = 0.0
-    meas_std_orientation_rad: float = 0.034  # as the simulated extractor (shared.scenarios)
+    meas_std_orientation_rad: float = 0.034  # as the simulated extractor (shared.sim.scenarios)
     meas_std_z_m: float = 5e-5
 
     # Initial covariance: per-state standard deviations (10 values; the u entries are ignored, u

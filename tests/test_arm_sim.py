@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from shared.arm_sim import ArmSimConfig, Push, SimulatedArm
 from shared.kinematics import N_JOINTS, Gen3Kinematics, rotation_vector
+from shared.sim.arm_sim import ArmSimConfig, Push, SimulatedArm
 
 HOME = np.deg2rad([0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0])
 

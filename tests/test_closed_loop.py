@@ -8,7 +8,7 @@ import pytest
 
 from services.cli import main
 from shared.closed_loop import ClosedLoopTrial, TrialSetup, run_trial
-from shared.scenarios import load_scenario
+from shared.sim.scenarios import load_scenario
 
 BAND = (0.0182, 0.022)
 

@@ -87,7 +87,7 @@ def commanded_twist(t: float, x: np.ndarray, phases: np.ndarray) -> np.ndarray:
 
 
 def measure(rng: np.random.Generator, x: np.ndarray, config: EKFConfig) -> np.ndarray:
-    """A line extractor's (s1, s2), as shared.measurement_sim corrupts them.
+    """A line extractor's (s1, s2), as shared.sim.measurement_sim corrupts them.
 
     The line is offset perpendicular to itself and rotated about the columns' midpoint; each
     point's Z gets independent noise; the points stay on their columns.

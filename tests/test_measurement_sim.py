@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from shared import touch_world as tw
-from shared.measurement_sim import FeatureMeasurement, FeatureSensorSim
-from shared.scenarios import MeasurementConfig
+from shared.sim import touch_world as tw
+from shared.sim.measurement_sim import FeatureMeasurement, FeatureSensorSim
+from shared.sim.scenarios import MeasurementConfig
+from shared.sim.touch_world import TouchReading, TouchWorld
 from shared.tactile_model import TactileModel
-from shared.touch_world import TouchReading, TouchWorld
 
 N = 20000
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from shared.metrics import SETTLING_TOLERANCE, moving_average, settling_time, trial_metrics
+from shared.sim.metrics import SETTLING_TOLERANCE, moving_average, settling_time, trial_metrics
 
 
 def test_moving_average_is_trailing() -> None:

@@ -1,4 +1,4 @@
-"""Tests of NNaLF (shared/perception/nnalf.py) and its training (services/train_segmenter.py).
+"""Tests of NNaLF (shared/perception/nnalf.py) and its training (services/tools/train_segmenter.py).
 
 The architecture and the training loop are checked on tiny models; the shipped checkpoint
 (shared/perception/weights/nnalf.pt) on a rendered straight ridge, on a frame without contact and
@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 import torch
 
-from services import train_segmenter as ts
-from services.dataset_io import write_dataset
+from services.tools import train_segmenter as ts
+from services.tools.dataset_io import write_dataset
 from shared.perception.dataset import make_sample
 from shared.perception.extractors import EXTRACTORS, Extractor, make_extractor
 from shared.perception.lines import ContourLine, orientation_error_rad, position_error_px

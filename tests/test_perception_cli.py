@@ -1,5 +1,5 @@
-"""Tests of the perception commands (services/perception_cli.py) and the dataset files
-(services/dataset_io.py): dataset make and read back, extract on rendered and real PNGs,
+"""Tests of the perception commands (services/tools/perception_cli.py) and the dataset files
+(services/tools/dataset_io.py): dataset make and read back, extract on rendered and real PNGs,
 eval-extractors on a tiny dataset."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import cv2
 import numpy as np
 import pytest
 
-from services import perception_cli
-from services.dataset_io import LABEL_KEYS, DatasetReader, label_path, read_sample
-from services.perception_cli import TABLE_KEYS, add_perception_commands, estimate_background
+from services.tools import perception_cli
+from services.tools.dataset_io import LABEL_KEYS, DatasetReader, label_path, read_sample
+from services.tools.perception_cli import TABLE_KEYS, add_perception_commands, estimate_background
 from shared.perception.dataset import make_sample
 from shared.perception.extractors import make_extractor, normalise_depth
 from shared.perception.lines import ContourLine, orientation_error_rad

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from shared.scenarios import (
+from shared.sim.scenarios import (
     SCENARIO_DIR,
     MeasurementConfig,
     PushConfig,
@@ -19,8 +19,8 @@ from shared.scenarios import (
     load_scenario,
     read_contour_csv,
 )
+from shared.sim.touch_world import TouchWorld
 from shared.tactile_model import TactileModel
-from shared.touch_world import TouchWorld
 
 SHIPPED = ["banana", "corner", "hexagon", "plate", "s-shape", "seam", "shoe-last", "straight-edge", "zipper"]
 SPEEDS = {

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from shared import touch_world as tw
+from shared.sim import touch_world as tw
+from shared.sim.touch_world import Contour, TouchObject, TouchReading, TouchWorld
 from shared.tactile_model import TactileModel
-from shared.touch_world import Contour, TouchObject, TouchReading, TouchWorld
 
 XI_D = np.array([0.0, 0.0, 0.0, 0.020])
 

@@ -5,11 +5,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.tune import load_tuned_overrides
+from services.tools.tune import load_tuned_overrides
 from shared.controllers import make_controller
-from shared.metrics import TrialMetrics
+from shared.sim.metrics import TrialMetrics
+from shared.sim.tuning import GAIN_RANGE, PAPER_RMSE, TUNING_SPACES, candidates, tuning_cost
 from shared.tactile_model import TactileModel
-from shared.tuning import GAIN_RANGE, PAPER_RMSE, TUNING_SPACES, candidates, tuning_cost
 
 
 def metrics(**changes: object) -> TrialMetrics:

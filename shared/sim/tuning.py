@@ -17,7 +17,7 @@ import numpy as np
 
 from shared.controllers.base import FEATURE_SCALES
 from shared.controllers.vbt_mpc import VbtMpcConfig
-from shared.metrics import TrialMetrics
+from shared.sim.metrics import TrialMetrics
 from shared.tactile_model import FEATURE_NAMES
 
 # The paper's RMSE on the printed S (section V.C), the yardstick of the feature errors.

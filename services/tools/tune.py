@@ -1,6 +1,6 @@
 """`vbt tune`: the comparison protocol's gain search, and the tuned settings `vbt run` uses.
 
-The search and its criterion are in `shared.tuning`; this module runs the candidates (on as many
+The search and its criterion are in `shared.sim.tuning`; this module runs the candidates (on as many
 processes as there are cores), writes the winner to `config/controllers/NAME.toml` and reads it
 back for the experiments.
 """
@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+from vbt_config import CONFIG_DIR
 
 from shared.closed_loop import ClosedLoopTrial, TrialSetup
-from shared.scenarios import load_scenario
-from shared.tactile_model import TactileModel
-from shared.tuning import (
+from shared.sim.scenarios import load_scenario
+from shared.sim.tuning import (
     GAIN_RANGE,
     REFINE_FRACTION,
     TUNING_SEED,
@@ -29,8 +29,9 @@ from shared.tuning import (
     refinements,
     tuning_cost,
 )
+from shared.tactile_model import TactileModel
 
-TUNED_DIR = Path(__file__).resolve().parents[1] / "config" / "controllers"
+TUNED_DIR = CONFIG_DIR / "controllers"
 
 
 def load_tuned_overrides(controller: str, directory: Path = TUNED_DIR) -> dict:
@@ -122,7 +123,7 @@ def tune(
         f"# Chosen by `vbt tune {controller} --samples {samples} --seed {seed}`: random search (gains",
         f"# log-uniform in {GAIN_RANGE} times the nominal ones), then {n_refine} perturbations of the best,",
         f"# on the tuning trials {list(TUNING_TRIALS)}",
-        f"# (seed {TUNING_SEED}), criterion shared.tuning.tuning_cost. Cost {costs[best]:.3f}"
+        f"# (seed {TUNING_SEED}), criterion shared.sim.tuning.tuning_cost. Cost {costs[best]:.3f}"
         f" (nominal {costs[0]:.3f}).",
         "[gains]",
         *(f"{k} = {_toml_value(v)}" for k, v in report["best_gains"].items()),

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.tuning import PAPER_RMSE
+from shared.sim.tuning import PAPER_RMSE
 
 EVALUATION_SEED = 0
 
@@ -32,7 +32,7 @@ class RunSpec:
 def _run(spec: RunSpec, out: Path) -> dict:
     """One `vbt run` (in a worker process): its summary, with figures under out/runs/."""
     from services.cli import run_trials, summary_json
-    from services.figures import write_trial_figures
+    from services.tools.figures import write_trial_figures
 
     results = run_trials(
         spec.scenario, spec.controller, spec.trials, spec.vmax, EVALUATION_SEED, progress=False

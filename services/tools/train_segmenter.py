@@ -1,5 +1,5 @@
 """`vbt train-segmenter`: train NNaLF's UNet++ segmenter (shared/perception/nnalf.py) on datasets
-written by `vbt dataset make` (layout in services/dataset_io.py).
+written by `vbt dataset make` (layout in services/tools/dataset_io.py).
 
     vbt train-segmenter --data DIR --val DIR --out CKPT_DIR [--epochs E] [--batch B] [--lr LR]
         [--resume] [--device cpu|cuda] [--input-size W H] [--width M] ...
@@ -50,7 +50,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from services.dataset_io import DatasetReader, ground_truth_line, image_path, label_path
+from services.tools.dataset_io import DatasetReader, ground_truth_line, image_path, label_path
 from shared.perception.lines import ContourLine, score_frame, table_one
 
 if TYPE_CHECKING:

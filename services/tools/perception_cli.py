@@ -1,7 +1,7 @@
 """The perception commands of `vbt`: the labelled dataset, contour extraction, Table I.
 
 - ``vbt dataset make --n N --seed S --split train|test --out DIR``: render a labelled dataset
-  (``shared/perception/dataset.py``; layout in ``services/dataset_io.py``) with one process per
+  (``shared/perception/dataset.py``; layout in ``services/tools/dataset_io.py``) with one process per
   core; sample i is ``default_rng([S, i])``, so any worker count gives the same files.
 - ``vbt dataset depth-model [--out NPZ]``: refit the shipped colour-to-gradient model (depth from
   RGB, ``shared/perception/depth_from_rgb.py``) on the renderer's ball presses.
@@ -56,7 +56,7 @@ import numpy as np
 from tqdm import tqdm
 
 import shared.perception
-from services.dataset_io import DatasetReader, sample_id, write_index, write_sample
+from services.tools.dataset_io import DatasetReader, sample_id, write_index, write_sample
 from shared.perception.dataset import SPLITS, make_sample
 from shared.perception.depth_from_rgb import ColourGradientModel, depth_from_rgb, fit_colour_to_gradient
 from shared.perception.extractors import Extractor, make_extractor, normalise_depth
@@ -605,7 +605,7 @@ def _positive_int(text: str) -> int:
 
 def add_perception_commands(sub: argparse._SubParsersAction) -> None:
     """Register the perception subcommands on the `vbt` parser."""
-    from services import train_segmenter
+    from services.tools import train_segmenter
 
     train = sub.add_parser(
         "train-segmenter", help="train NNaLF's UNet++ segmenter (CPU, or CUDA when there is one)"

@@ -5,7 +5,7 @@ pydantic models below. ``load_scenario`` also accepts a path to a TOML file or t
 (``x,y[,z]`` rows in metres). This module is the only file I/O in ``shared/``.
 
 Objects are built in their own frame (the contour starts at the origin heading +x, see
-``shared.touch_world``) and placed in the base frame B by ``origin_m`` and ``yaw_rad``.
+``shared.sim.touch_world``) and placed in the base frame B by ``origin_m`` and ``yaw_rad``.
 """
 
 from __future__ import annotations
@@ -26,10 +26,11 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from vbt_config import CONFIG_DIR
 
-from shared import touch_world as tw
+from shared.sim import touch_world as tw
 
-SCENARIO_DIR = Path(__file__).resolve().parents[1] / "config" / "scenarios"
+SCENARIO_DIR = CONFIG_DIR / "scenarios"
 DEFAULT_ORIGIN_M = (0.40, 0.0, 0.05)  # where contours start in B: in front of the Gen3, on a table
 CSV_DEFAULT_SPEED_MPS = 0.005
 

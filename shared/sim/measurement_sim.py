@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.scenarios import MeasurementConfig
+from shared.sim.scenarios import MeasurementConfig
+from shared.sim.touch_world import TouchReading
 from shared.tactile_model import TactileModel
-from shared.touch_world import TouchReading
 
 __all__ = ["FeatureMeasurement", "FeatureSensorSim"]
 

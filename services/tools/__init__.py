@@ -1,0 +1,1 @@
+"""The command-line tools of `vbt` that are not services: run, tune, experiments, perception."""
