@@ -1,23 +1,52 @@
-"""The safety rules of DESIGN.md section 5, as a pure monitor the controller consults each period."""
+"""The safety rules (docs/design.md, "Safety"): when the controller must stop the arm, and when it
+may move it again.
+
+Two pieces, both pure:
+
+- :func:`assess` looks at what the controller knows at time t (the newest estimate, when it
+  arrived, the measurement bookkeeping carried in it) and says whether a twist may be sent:
+  :data:`Verdict.OK`, :data:`Verdict.WAIT` (no contact yet: hold still, not an error) or a
+  :class:`StopReason`.
+- :class:`SafetyMonitor` latches a stop: RUNNING -> STOPPED(reason) at the first bad verdict;
+  STOPPED -> RUNNING only when the verdict is OK again *and* a measurement in contact was captured
+  after the stop began *and*, with ``resume="on_request"``, someone asked for it after the stop
+  (``vbt resume``). The controller publishes zero twists while it is not RUNNING.
+
+Times are seconds on the controller's clock; stamps of measurements are on the same clock (one
+host, or synchronised clocks).
+"""
 
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
-from shared.tactile_model import XI
+N_STATES = 10
+DELTA_INDEX = 9  # delta in x = (s1, s2, xi)
 
 
-class SafetyState(enum.Enum):
-    OK = "ok"
-    WAITING_FOR_CONTACT = "waiting_for_contact"  # no estimate yet: hold still
+class SafetyMode(enum.StrEnum):
+    WAITING = "waiting"  # no contact yet: the arm is held still
+    RUNNING = "running"
+    STOPPED = "stopped"
+
+
+class StopReason(enum.StrEnum):
     NO_CONTACT = "no_contact"  # no contour in the last frames
-    STALE_FEATURES = "stale_features"  # no measurement for too long
     OUT_OF_BAND = "out_of_band"  # delta outside the contact band
+    STALE_MEASUREMENT = "stale_measurement"  # no measurement in contact for too long
+    NO_ESTIMATE = "no_estimate"  # the estimator fell silent
+    INVALID_ESTIMATE = "invalid_estimate"  # NaN, infinity or an impossible state
     SOLVER_FAILURE = "solver_failure"
-    INVALID_STATE = "invalid_state"  # NaN or wrong shape
+
+
+class Verdict(enum.StrEnum):
+    OK = "ok"
+    WAIT = "wait"
 
 
 @dataclass(frozen=True)
@@ -26,43 +55,131 @@ class SafetyConfig:
     band_margin: float = 0.5e-3  # tolerated excursion beyond the band before stopping [m]
     max_missing_frames: int = 3  # consecutive frames without a contour
     max_measurement_age_s: float = 0.35  # about 5 frames at 15 Hz, latency included
+    max_estimate_age_s: float = 0.06  # 3 control periods at 50 Hz
+    resume: Literal["auto", "on_request"] = "auto"
+
+    def __post_init__(self) -> None:
+        lo, hi = self.contact_band
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo < hi):
+            raise ValueError(f"contact_band must be 0 < lo < hi [m], got {self.contact_band}")
+        for name in ("band_margin", "max_measurement_age_s", "max_estimate_age_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"SafetyConfig.{name} must be finite and >= 0, got {value}")
+        if self.max_missing_frames < 1:
+            raise ValueError(f"max_missing_frames must be >= 1, got {self.max_missing_frames}")
+        if self.resume not in ("auto", "on_request"):
+            raise ValueError(f"resume must be 'auto' or 'on_request', got {self.resume!r}")
 
 
-@dataclass
-class SafetyMonitor:
-    """Counts frames without contact and checks the estimate before a twist is sent.
+@dataclass(frozen=True)
+class EstimateView:
+    """What the controller knows of the newest estimate."""
 
-    Holds only the bookkeeping of the frames it was shown; the decision is a pure function of that
-    and of the arguments of `check`.
+    initialized: bool
+    x: np.ndarray  # (10,)
+    received_t: float  # when it arrived [s]
+    last_contact_t: float | None  # capture time of the newest frame with a contour [s]
+    missing_frames: int  # consecutive newest frames without a contour
+
+
+def assess(
+    config: SafetyConfig, t: float, estimate: EstimateView | None, has_run: bool
+) -> Verdict | StopReason:
+    """May a twist be sent at time t [s]? ``has_run``: the controller has moved the arm before.
+
+    Before the first contact the answer is WAIT (hold still); once the arm has moved, anything
+    that is not OK is a stop.
     """
+    if estimate is None:
+        return StopReason.NO_ESTIMATE if has_run else Verdict.WAIT
+    if t - estimate.received_t > config.max_estimate_age_s + 1e-9:
+        return StopReason.NO_ESTIMATE
+    if estimate.missing_frames >= config.max_missing_frames:
+        return StopReason.NO_CONTACT
+    if not estimate.initialized or estimate.last_contact_t is None:
+        return StopReason.NO_CONTACT if has_run else Verdict.WAIT
+    x = estimate.x
+    if x.shape != (N_STATES,) or not np.all(np.isfinite(x)) or x[2] <= 0 or x[5] <= 0:
+        return StopReason.INVALID_ESTIMATE
+    if t - estimate.last_contact_t > config.max_measurement_age_s + 1e-9:
+        return StopReason.STALE_MEASUREMENT
+    lo, hi = config.contact_band
+    if not lo - config.band_margin <= x[DELTA_INDEX] <= hi + config.band_margin:
+        return StopReason.OUT_OF_BAND
+    return Verdict.OK
 
-    config: SafetyConfig = SafetyConfig()
-    missing_frames: int = 0
-    last_contact_capture_time: float | None = None
 
-    def frame(self, capture_time: float, contact: bool) -> None:
-        """Record one tactile frame's outcome (contour found or not)."""
-        if contact:
-            self.missing_frames = 0
-            if self.last_contact_capture_time is None or capture_time > self.last_contact_capture_time:
-                self.last_contact_capture_time = capture_time
-        else:
-            self.missing_frames += 1
+@dataclass(frozen=True)
+class Transition:
+    """A change of the safety mode."""
 
-    def check(self, t: float, estimate: np.ndarray | None, solver_ok: bool = True) -> SafetyState:
-        """The state to act on at time t [s] given the current estimate x (10,)."""
-        if self.missing_frames >= self.config.max_missing_frames:
-            return SafetyState.NO_CONTACT
-        if estimate is None or self.last_contact_capture_time is None:
-            return SafetyState.WAITING_FOR_CONTACT
-        if estimate.shape != (10,) or not np.all(np.isfinite(estimate)):
-            return SafetyState.INVALID_STATE
-        if t - self.last_contact_capture_time > self.config.max_measurement_age_s:
-            return SafetyState.STALE_FEATURES
-        lo, hi = self.config.contact_band
-        delta = estimate[XI][3]
-        if not lo - self.config.band_margin <= delta <= hi + self.config.band_margin:
-            return SafetyState.OUT_OF_BAND
-        if not solver_ok:
-            return SafetyState.SOLVER_FAILURE
-        return SafetyState.OK
+    t: float
+    mode: SafetyMode
+    reason: StopReason | None
+
+
+class SafetyMonitor:
+    """The safety state machine: WAITING -> RUNNING <-> STOPPED(reason)."""
+
+    def __init__(self, config: SafetyConfig | None = None) -> None:
+        self.config = config or SafetyConfig()
+        self.mode = SafetyMode.WAITING
+        self.reason: StopReason | None = None
+        self.since = 0.0
+        self.has_run = False
+        self._resume_requested_t: float | None = None
+
+    def request_resume(self, t: float) -> None:
+        """An operator's resume request at time t (needed with ``resume="on_request"``)."""
+        self._resume_requested_t = t
+
+    def resume_blocker(self, verdict: Verdict | StopReason, last_contact_t: float | None) -> str | None:
+        """Why a stopped controller may not resume now (None: it may)."""
+        if self.mode is not SafetyMode.STOPPED:
+            return None
+        if verdict is not Verdict.OK:
+            return f"the stop condition holds: {verdict.value}"
+        if last_contact_t is None or last_contact_t <= self.since:
+            return "no measurement in contact since the stop"
+        if self.config.resume == "on_request" and (
+            self._resume_requested_t is None or self._resume_requested_t < self.since
+        ):
+            return "waiting for a resume request (vbt resume)"
+        return None
+
+    def update(
+        self, t: float, verdict: Verdict | StopReason, last_contact_t: float | None
+    ) -> Transition | None:
+        """Apply the verdict at time t; the transition if the mode changed (resumes included)."""
+        if isinstance(verdict, StopReason):
+            if self.mode is SafetyMode.STOPPED:
+                self.reason = verdict  # still stopped; report what blocks now
+                return None
+            return self._enter(t, SafetyMode.STOPPED, verdict)
+        if verdict is Verdict.WAIT:
+            if self.mode is SafetyMode.RUNNING:  # assess never waits once the arm moved
+                return self._enter(t, SafetyMode.STOPPED, StopReason.NO_CONTACT)
+            return None
+        if self.mode is SafetyMode.WAITING:
+            self.has_run = True
+            return self._enter(t, SafetyMode.RUNNING, None)
+        if self.mode is SafetyMode.STOPPED:
+            if self.resume_blocker(verdict, last_contact_t) is not None:
+                return None
+            return self._enter(t, SafetyMode.RUNNING, None)
+        return None
+
+    def fail(self, t: float, reason: StopReason) -> Transition | None:
+        """A stop found while computing the twist (a solver failure)."""
+        return self.update(t, reason, None)
+
+    def _enter(self, t: float, mode: SafetyMode, reason: StopReason | None) -> Transition:
+        self.mode, self.reason, self.since = mode, reason, t
+        if mode is SafetyMode.RUNNING:
+            self.has_run = True
+        return Transition(t, mode, reason)
+
+    @property
+    def running(self) -> bool:
+        return self.mode is SafetyMode.RUNNING

@@ -15,7 +15,7 @@ import pytest
 
 from services.tools import perception_cli
 from services.tools.dataset_io import LABEL_KEYS, DatasetReader, label_path, read_sample
-from services.tools.perception_cli import TABLE_KEYS, add_perception_commands, estimate_background
+from services.tools.perception_cli import TABLE_KEYS, add_commands, estimate_background
 from shared.perception.dataset import make_sample
 from shared.perception.extractors import make_extractor, normalise_depth
 from shared.perception.lines import ContourLine, orientation_error_rad
@@ -27,7 +27,7 @@ CLASSICAL = ("ealf", "eaef", "caef")
 
 def run(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="vbt")
-    add_perception_commands(parser.add_subparsers(dest="command", required=True))
+    add_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
     return int(args.func(args))
 

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import pytest
 
 from shared.sim import touch_world as tw
+from shared.sim.scenarios import read_contour_csv
 from shared.sim.touch_world import Contour, TouchObject, TouchReading, TouchWorld
 from shared.tactile_model import TactileModel
+from vbt_config import CONFIG_DIR
 
 XI_D = np.array([0.0, 0.0, 0.0, 0.020])
 
@@ -125,6 +128,115 @@ def test_progress_wraps_on_closed_contours() -> None:
     assert c.progress(0.05, 0.07) == pytest.approx(0.02)
     s = tw.straight_edge(0.1)
     assert s.progress(0.09, 0.01) == pytest.approx(-0.08)
+
+
+def _window_brute_force(c: Contour, p: np.ndarray, arc: float, reach: float) -> tuple[float, float]:
+    """(arc, distance) of the nearest point among 2 um samples of the window: the reference."""
+    if c.closed:
+        arcs = np.mod(np.linspace(arc - reach, arc + reach, int(2 * reach / 2e-6) + 1), c.length)
+    else:
+        arcs = np.linspace(max(arc - reach, 0.0), min(arc + reach, c.length), int(2 * reach / 2e-6) + 1)
+    d = np.linalg.norm(c.point_at(arcs) - p, axis=1)
+    k = int(np.argmin(d))
+    return float(arcs[k]), float(d[k])
+
+
+def test_nearest_within_is_exact_in_its_window() -> None:
+    rng = np.random.default_rng(3)
+    for c in (tw.s_shape(), tw.hexagon(), tw.circle(0.02)):
+        for _ in range(20):
+            # Windows round the start of closed contours too, where they wrap.
+            near_start = rng.random() < 0.5
+            arc = float(rng.uniform(-0.01, 0.01) % c.length if near_start else rng.uniform(0, c.length))
+            reach = float(rng.uniform(0.001, 0.02))
+            p = c.point_at(float(rng.uniform(0.0, c.length))) + rng.normal(0.0, 0.01, 3)
+            got_arc, got_dist, got_point = c.nearest_within(p, arc, reach)
+            _, ref_dist = _window_brute_force(c, p, arc, reach)
+            assert got_dist == pytest.approx(ref_dist, abs=1e-8)
+            assert got_dist <= ref_dist + 1e-12  # exact: never worse than the samples
+            assert abs(c.progress(arc, got_arc)) <= reach + 1e-12
+            np.testing.assert_allclose(c.point_at(got_arc), got_point, atol=1e-12)
+            assert 0.0 <= got_arc < c.length if c.closed else 0.0 <= got_arc <= c.length
+    # A window wider than a closed contour is the whole contour: the global nearest.
+    c = tw.circle(0.01)
+    p = np.array([0.003, 0.015, 0.001])
+    assert c.nearest_within(p, 0.0, c.length)[1] == pytest.approx(c.nearest(p)[1], abs=1e-15)
+    # On an open contour the window is clipped at the ends; the nearest point may be its edge.
+    s = tw.straight_edge(0.1)
+    assert s.nearest_within([0.08, 0.001, 0.0], 0.01, 0.005)[0] == pytest.approx(0.015)
+    assert s.nearest_within([0.08, 0.001, 0.0], 0.09, 0.05)[0] == pytest.approx(0.08)
+    for bad in ((np.zeros(2), 0.0, 0.01), (np.zeros(3), math.nan, 0.01), (np.zeros(3), 0.0, -1.0)):
+        with pytest.raises(ValueError, match="nearest_within"):
+            s.nearest_within(*bad)
+
+
+def lemniscate(a: float = 0.05) -> Contour:
+    """Gerono's figure-8 x = a sin t, y = a sin t cos t, from its right tip: it crosses itself at 0."""
+    t = np.linspace(0.5 * math.pi, 2.5 * math.pi, 4000, endpoint=False)
+    return tw.polyline(np.column_stack([a * np.sin(t), a * np.sin(t) * np.cos(t)]), closed=True)
+
+
+def shipped_figure_eight() -> Contour:
+    points, closed = read_contour_csv(CONFIG_DIR / "contours" / "figure-eight.csv")
+    assert closed
+    return tw.polyline(points, closed)
+
+
+@pytest.mark.parametrize("make", [lemniscate, shipped_figure_eight])
+def test_arc_runs_on_through_a_self_crossing(model: TactileModel, make: object) -> None:
+    c = make()  # type: ignore[operator]
+    w = world(c, model)
+    # Off the crest by 0.5 mm: near the crossing the other branch is then nearer than this one.
+    xi = np.array([0.0005, 0.0, 0.0, 0.020])
+    step = 0.001  # [m] between readings
+    arcs = np.arange(0.0, c.length, step)
+    previous: TouchReading | None = None
+    tracked, global_arcs = [], []
+    for arc in arcs:
+        T = w.sensor_pose_for_features(float(arc), xi, refine=False)
+        previous = w.sense(T, previous)
+        tracked.append(previous.arc)
+        global_arcs.append(w.sense(T).arc)
+    tracked, global_arcs = np.array(tracked), np.array(global_arcs)
+    steps = np.array([w.progress(a, b) for a, b in itertools.pairwise(tracked)])
+    assert np.all(steps > 0.0) and np.max(steps) < 2 * step  # monotonic through the crossing
+    np.testing.assert_allclose(tracked, arcs, atol=1e-3)
+    total = float(np.sum(steps)) + w.progress(tracked[-1], tracked[0])  # the closing step back to 0
+    assert total == pytest.approx(c.length, abs=1e-9)
+    # The global nearest point jumps to the other branch at the crossing: that broke the progress.
+    jumps = [abs(w.progress(a, b)) for a, b in itertools.pairwise(global_arcs)]
+    assert max(jumps) > 0.25 * c.length
+    # Without a previous arc, or with a lost one (NaN), the reading falls back to the global nearest.
+    T = w.sensor_pose_for_features(0.02, xi, refine=False)
+    lost = TouchReading(False, arc=math.nan)
+    assert w.sense(T, lost).arc == pytest.approx(w.sense(T).arc, abs=1e-15)
+    with pytest.raises(ValueError, match="max_step_m"):
+        w.sense(T, previous, max_step_m=-0.001)
+
+
+def test_sense_keeps_the_arc_within_its_window(model: TactileModel) -> None:
+    w = world(tw.straight_edge(0.2), model)
+    first = w.sense(down_pose(np.array([0.05, 0.0, 0.02])))
+    jumped = down_pose(np.array([0.07, 0.0, 0.02]))  # 2 cm further: more than a step allows
+    assert w.sense(jumped, first).arc == pytest.approx(0.05 + tw.MAX_STEP_M + tw.ARC_MARGIN_M)
+    assert w.sense(jumped, first, max_step_m=0.05).arc == pytest.approx(0.07)
+    # Farther still, the window's nearest point is off the gel: the contour is found anywhere again.
+    teleported = w.sense(down_pose(np.array([0.15, 0.0, 0.02])), first)
+    assert teleported.arc == pytest.approx(0.15) and teleported.path_error == pytest.approx(0.0, abs=1e-9)
+    # Off the gel altogether, the arc is unknown, as without a previous reading.
+    assert math.isnan(w.sense(down_pose(np.array([0.15, 0.05, 0.02])), first).arc)
+
+
+def test_a_start_hint_settles_a_start_on_the_crossing(model: TactileModel) -> None:
+    c = lemniscate()
+    w = world(c, model)
+    half = c.length / 2  # Gerono's figure-8 from its right tip crosses itself at L/4 and 3L/4
+    for crossing in (0.25 * c.length, 0.75 * c.length):
+        other = crossing + half
+        T = w.sensor_pose_for_features(crossing, XI_D, refine=False)
+        for hint in (crossing, other):
+            reading = w.sense(T, TouchReading(False, arc=hint % c.length))
+            assert abs(w.progress(hint, reading.arc)) < 1e-3
 
 
 # --- sensing -------------------------------------------------------------------------------------

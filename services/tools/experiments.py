@@ -7,8 +7,10 @@ per-run summaries and plots under DIR/runs/, and all tables to DIR/results.md.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import sys
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -31,8 +33,8 @@ class RunSpec:
 
 def _run(spec: RunSpec, out: Path) -> dict:
     """One `vbt run` (in a worker process): its summary, with figures under out/runs/."""
-    from services.cli import run_trials, summary_json
     from services.tools.figures import write_trial_figures
+    from services.tools.run import run_trials, summary_json
 
     results = run_trials(
         spec.scenario, spec.controller, spec.trials, spec.vmax, EVALUATION_SEED, progress=False
@@ -227,3 +229,31 @@ def run_experiments(
     results = out / "results.md"
     results.write_text("\n".join(sections))
     return results
+
+
+def cmd_experiments(args: argparse.Namespace) -> int:
+    names = args.only or list(EXPERIMENTS)
+    unknown = sorted(set(names) - set(EXPERIMENTS))
+    if unknown:
+        print(f"vbt experiments: unknown {unknown}; valid: {', '.join(EXPERIMENTS)}", file=sys.stderr)
+        return 2
+    try:
+        results = run_experiments(names, Path(args.out), args.workers, tables_only=args.tables_only)
+    except FileNotFoundError as error:
+        print(f"vbt experiments: {error}", file=sys.stderr)
+        return 2
+    print(f"tables in {results}")
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    experiments = sub.add_parser(
+        "experiments", help="rerun the paper's simulation findings and write the tables"
+    )
+    experiments.add_argument("--only", nargs="+", default=None, help="experiments to run (default: all)")
+    experiments.add_argument("--out", default="runs/experiments")
+    experiments.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    experiments.add_argument(
+        "--tables-only", action="store_true", help="rewrite the tables from the runs saved in --out"
+    )
+    experiments.set_defaults(func=cmd_experiments)

@@ -11,7 +11,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt
 import numpy as np
 
-from shared.closed_loop import TrialResult
+from shared.sim.trial import TrialResult
 
 FEATURE_LABELS = (r"$r_e$ [mm]", r"$\beta_e$ [rad]", r"$\alpha_e$ [rad]", r"$\delta_e$ [mm]")
 FEATURE_SCALE = (1e3, 1.0, 1.0, 1e3)  # SI to the plotted unit
@@ -26,9 +26,7 @@ def path_figure(results: list[TrialResult], path: Path, title: str) -> None:
     for result in results:
         points = result.series["contact_point"]
         ok = np.all(np.isfinite(points), axis=1)
-        label = f"trial {result.setup.trial}" + (
-            "" if result.metrics.completed else f" ({result.end_reason})"
-        )
+        label = f"trial {result.trial}" + ("" if result.metrics.completed else f" ({result.end_reason})")
         ax.plot(points[ok, 0] * 1e3, points[ok, 1] * 1e3, lw=1.2, label=label)
         if ok.any():
             ax.plot(points[ok, 0][0] * 1e3, points[ok, 1][0] * 1e3, "k.", ms=6)

@@ -603,7 +603,7 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def add_perception_commands(sub: argparse._SubParsersAction) -> None:
+def add_commands(sub: argparse._SubParsersAction) -> None:
     """Register the perception subcommands on the `vbt` parser."""
     from services.tools import train_segmenter
 

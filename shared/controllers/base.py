@@ -234,6 +234,19 @@ class Controller(abc.ABC):
         self._last_twist = np.zeros(N_INPUTS)
         self._last_t = None
 
+    def note_applied(self, twist: np.ndarray) -> None:
+        """The twist the arm actually got since the last step (the bridge's, after its own clamp
+        or a stop). If it is not the one this controller returned, the memory built on that one
+        is stale: forget it, and remember the applied twist as the previous one."""
+        applied = np.asarray(twist, dtype=float)
+        if applied.shape != (N_INPUTS,) or not np.all(np.isfinite(applied)):
+            return
+        if not np.allclose(applied, self._last_twist, rtol=0.0, atol=1e-9):
+            last_t = self._last_t
+            self.reset()
+            self._last_t = last_t  # the step timing is still right
+            self._last_twist = applied.copy()
+
     def step(self, t: float, x: np.ndarray) -> ControlOutput:
         """One control step at time t [s] from the state estimate x = (s1, s2, xi)."""
         start = time.perf_counter()

@@ -42,7 +42,9 @@ numbers). :data:`DEFAULT_WEIGHTS` is the checkpoint shipped with the repo
 (``shared/perception/weights``, see its README for how it was trained and what each inference
 choice costs). Threads: torch's intra-op threads are process-wide and are left alone unless
 :func:`make_nnalf_extractor` is given ``threads``; on a machine whose other cores are busy, use
-one (a descheduled second OpenMP thread stalls every operator).
+one (a descheduled second OpenMP thread stalls every operator). Device: the CPU by default;
+``device="cuda"`` (or ``"auto"``: CUDA when torch sees a GPU) runs the network on the GPU, the line
+fit stays on the CPU.
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "nnalf.pt"
 InferenceMode = Literal["eager", "trace"]
 Precision = Literal["fp32", "bf16"]
 MemoryLayout = Literal["channels_last", "contiguous"]  # NHWC or NCHW tensors in memory
+Device = str  # "cpu", "cuda", "cuda:N", or "auto" (CUDA when torch sees one, else the CPU)
 Weighting = Literal["probability", "per_length"]
 MIN_MASS_SHARE = 0.25  # a region with less of the largest one's probability mass is not a candidate
 
@@ -373,6 +376,29 @@ def _memory_format(layout: MemoryLayout) -> torch.memory_format:
     raise ValueError(f"layout must be 'channels_last' or 'contiguous', got {layout!r}")
 
 
+def resolve_device(device: Device = "cpu") -> torch.device:
+    """The torch device for "cpu", "cuda", "cuda:N" or "auto" (CUDA when torch sees one);
+    ValueError for CUDA when torch has none, or for anything else."""
+    if not isinstance(device, str):
+        raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    name = device.strip().lower()
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cpu":
+        return torch.device("cpu")
+    index = name.removeprefix("cuda:") if name.startswith("cuda:") else ("" if name == "cuda" else None)
+    if index is None or not (index == "" or index.isdigit()):
+        raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"device {device!r} asked for, but torch sees no CUDA device "
+            f"(torch {torch.__version__}, CUDA build {torch.version.cuda or 'none'}): use 'cpu' or 'auto'"
+        )
+    if index and int(index) >= torch.cuda.device_count():
+        raise ValueError(f"device {device!r}: torch sees {torch.cuda.device_count()} CUDA device(s)")
+    return torch.device(name)
+
+
 def to_tensor(images: np.ndarray, layout: MemoryLayout = "channels_last") -> torch.Tensor:
     """(N, H, W, 3) or (H, W, 3) uint8 -> (N, 3, H, W) float32, in channels_last (NHWC) memory
     by default, the images' own order, or contiguous (NCHW)."""
@@ -507,7 +533,8 @@ class Segmenter:
     under ``torch.inference_mode``, with weights and activations in ``layout`` memory
     (channels_last by default: NHWC, faster on the CPU; "contiguous" is NCHW, the same numbers);
     ``precision="bf16"`` (eager only) runs the network (not its fp32 input normalisation) under
-    CPU autocast to bfloat16.
+    autocast to bfloat16. ``device`` (see :func:`resolve_device`): where the weights live, the
+    input tensors go and the trace is made; the probabilities come back to the CPU.
     """
 
     def __init__(
@@ -516,6 +543,7 @@ class Segmenter:
         mode: InferenceMode = "trace",
         precision: Precision = "fp32",
         layout: MemoryLayout = "channels_last",
+        device: Device = "cpu",
     ) -> None:
         if mode not in ("eager", "trace"):
             raise ValueError(f"mode must be 'eager' or 'trace', got {mode!r}")
@@ -526,15 +554,16 @@ class Segmenter:
             # saves nothing at these sizes anyway (the run is op overhead, not arithmetic).
             raise ValueError("precision 'bf16' needs mode 'eager' (a bf16 trace is not supported)")
         memory_format = _memory_format(layout)
+        self.device = resolve_device(device)
         self.config = model.config
         self.mode = mode
         self.precision = precision
         self.layout = layout
-        model = model.eval().to(memory_format=memory_format)  # type: ignore[call-overload]
+        model = model.eval().to(device=self.device, memory_format=memory_format)  # type: ignore[call-overload]
         self._module: Any = model
         if mode == "trace":
             w, h = self.config.input_size
-            example = torch.zeros(1, 3, h, w).contiguous(memory_format=memory_format)
+            example = torch.zeros(1, 3, h, w, device=self.device).contiguous(memory_format=memory_format)
             with torch.no_grad(), warnings.catch_warnings():
                 # torch 2.13 marks TorchScript deprecated (for torch.compile, which needs a C++
                 # toolchain and minutes at start-up); the pinned version traces and freezes fine.
@@ -546,14 +575,14 @@ class Segmenter:
                     self._module(example)
 
     def _autocast(self) -> torch.autocast:
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16")
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
     def probabilities(self, rgb: np.ndarray) -> np.ndarray:
         """Contact probabilities (h, w) float32 at the input size of one RGB frame."""
         small = resize_rgb(rgb, self.config.input_size)
         with torch.inference_mode(), self._autocast():
-            logits = self._module(to_tensor(small, self.layout))
-        return torch.sigmoid(logits[0, 0].float()).numpy()
+            logits = self._module(to_tensor(small, self.layout).to(self.device))
+        return torch.sigmoid(logits[0, 0].float()).cpu().numpy()
 
 
 @dataclass
@@ -615,16 +644,20 @@ def make_nnalf_extractor(
     weighting: Weighting = "per_length",
     precision: Precision = "fp32",
     layout: MemoryLayout = "channels_last",
+    device: Device = "cpu",
 ) -> NnalfExtractor:
     """The registry's factory: the shipped checkpoint (or ``weights``) as an extractor.
 
     ``threads``: if given, ``torch.set_num_threads`` (a process-wide setting, so only on request).
     The defaults are the measured choices (see the weights' README): traced fp32 in channels_last
-    memory, per-length weights.
+    memory, per-length weights, on the CPU (``device``: see :func:`resolve_device`).
     """
+    target = resolve_device(device)  # before loading anything: a bad device is a config error
     if threads is not None:
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
         torch.set_num_threads(int(threads))
     model = load_segmenter(DEFAULT_WEIGHTS if weights is None else weights)
-    return NnalfExtractor(Segmenter(model, mode, precision, layout), threshold, min_area_px, weighting)
+    return NnalfExtractor(
+        Segmenter(model, mode, precision, layout, str(target)), threshold, min_area_px, weighting
+    )

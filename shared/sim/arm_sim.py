@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.devices.arm import Arm, ArmError
 from shared.kinematics import (
     Gen3Kinematics,
     check_joint_vector,
@@ -183,3 +184,46 @@ class SimulatedArm:
             self._q, self._q_dot = q_new, q_dot
             t = t_next
         self._t = float(t_until)
+
+
+class SimulatedGen3(Arm):
+    """The bridge's view of a :class:`SimulatedArm`: time starts when the run starts.
+
+    Before ``begin(t)`` the arm holds still at its start posture and ignores time; after, its own
+    clock is ``t - t_begin``, so the scenario's pushes happen at their times from the start of
+    the motion, however long the services took to come up.
+    """
+
+    name = "sim-gen3"
+
+    def __init__(self, arm: SimulatedArm) -> None:
+        self.arm = arm
+        self._t0: float | None = None
+
+    def connect(self) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        self.arm.stop()
+
+    def begin(self, t: float) -> None:
+        if self._t0 is None:
+            self._t0 = t - self.arm.t
+
+    def _advance(self, t: float) -> None:
+        if self._t0 is not None and t - self._t0 > self.arm.t:
+            self.arm.step(t - self._t0)
+
+    def read(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        self._advance(t)
+        return self.arm.q, self.arm.q_dot
+
+    def send_twist(self, t: float, twist_C: np.ndarray) -> None:
+        self._advance(t)
+        if self._t0 is None:
+            raise ArmError("the run has not started: the simulated arm holds still")
+        self.arm.command_twist(twist_C)
+
+    def stop(self, t: float) -> None:
+        self._advance(t)
+        self.arm.stop()

@@ -26,9 +26,10 @@ from pydantic import (
     field_validator,
     model_validator,
 )
-from vbt_config import CONFIG_DIR
 
 from shared.sim import touch_world as tw
+from shared.tomlconfig import describe_errors, find_line
+from vbt_config import CONFIG_DIR
 
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
 DEFAULT_ORIGIN_M = (0.40, 0.0, 0.05)  # where contours start in B: in front of the Gen3, on a table
@@ -406,60 +407,19 @@ def _scenario_from_toml(path: Path) -> Scenario:
     try:
         scenario = Scenario.model_validate(data)
     except ValidationError as e:
-        raise ValueError(_describe_errors(path, raw_text, e)) from None
+        raise ValueError(describe_errors(path, raw_text, e, "scenario", OBJECT_KINDS)) from None
     try:
         obj = scenario.build_object()
     except ValueError as e:
         raise ValueError(f"{path}: the object cannot be built: {e}") from None
     lo, hi = scenario.start.arc_m
     if not obj.contour.closed and (lo < 0.0 or hi > obj.contour.length):
-        line = _find_line(raw_text, ("start", "arc_m"))
+        line = find_line(raw_text, ("start", "arc_m"), OBJECT_KINDS)
         raise ValueError(
             f"{path}, line {line or '?'}: start.arc_m {scenario.start.arc_m} is outside the open "
             f"contour's [0, {obj.contour.length:.4f}] m"
         )
     return scenario
-
-
-def _describe_errors(path: Path, text: str, error: ValidationError) -> str:
-    lines = []
-    for err in error.errors():
-        loc = tuple(str(part) for part in err["loc"])
-        if err["type"] in ("union_tag_invalid", "union_tag_not_found"):
-            loc = (*loc, "kind")
-        line = _find_line(text, loc)
-        where = f"line {line}" if line else "line ?"
-        key = ".".join(loc) if loc else "(top level)"
-        lines.append(f"{path}, {where}: {key}: {err['msg']}")
-    return f"{path}: invalid scenario:\n  " + "\n  ".join(lines)
-
-
-def _find_line(text: str, loc: tuple[str, ...]) -> int | None:
-    """Best-effort line number (1-based) of a key path in a TOML text; None if absent."""
-    keys = [k for k in loc if not k.isdigit() and k not in OBJECT_KINDS]
-    if not keys:
-        return None
-    table: list[str] = []
-    best: int | None = None
-    header = re.compile(r"^\s*\[+\s*([^\]]+?)\s*\]+\s*(#.*)?$")
-    for number, line in enumerate(text.splitlines(), start=1):
-        m = header.match(line)
-        if m:
-            table = [part.strip().strip('"') for part in m.group(1).split(".")]
-            if table == keys:
-                best = number
-            continue
-        m = re.match(r"^\s*([A-Za-z0-9_\-\".]+)\s*=", line)
-        if not m:
-            continue
-        full = table + [part.strip().strip('"') for part in m.group(1).split(".")]
-        if full == keys:
-            return number
-        if best is None and len(full) >= 1 and full == keys[: len(full)]:
-            best = number  # the enclosing key (e.g. an inline table)
-    if best is None and len(keys) > 1:
-        return _find_line(text, loc[:-1])
-    return best
 
 
 def read_contour_csv(path: str | Path) -> tuple[np.ndarray, bool]:

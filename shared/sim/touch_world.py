@@ -15,6 +15,10 @@ crest point at depth Z < z_rest is seen at ``z_rest - (z_rest - Z) (1 - complian
 Only the contour segments near the sensor are examined: the contour's segments are grouped in
 chunks of consecutive segments with bounding spheres, and a chunk is examined only when its sphere
 meets the sphere bounding the sensing volume (exact, no windowing heuristics).
+
+A reading's arc (progress along the contour) is the nearest contour point's, sought near the
+previous reading's arc when there is one, so that it runs on continuously through a self-crossing
+(a figure-8) instead of jumping to the other branch.
 """
 
 from __future__ import annotations
@@ -30,9 +34,17 @@ from shared.tactile_model import TactileModel
 DEFAULT_SPACING = 0.25e-3  # [m] resampling spacing of contours, fine against the 0.063 mm/px scale
 _CHUNK = 32  # consecutive segments per bounding sphere
 _DUPLICATE_TOL = 1e-9  # [m] consecutive points closer than this are merged
+# How far the gel centre may move between two readings [m]: 0.5 m/s at the loop's 50 Hz, far above
+# any following speed. The arc window around the previous reading adds ARC_MARGIN_M, because the
+# nearest point moves faster along a curve than a sensor beside it. Both stay far below the arc
+# between the two branches at a crossing (half a figure-8).
+MAX_STEP_M = 0.010
+ARC_MARGIN_M = 0.003
 
 __all__ = [
+    "ARC_MARGIN_M",
     "DEFAULT_SPACING",
+    "MAX_STEP_M",
     "Contour",
     "TouchObject",
     "TouchReading",
@@ -278,6 +290,61 @@ class Contour:
             arcs[k], dists[k], points[k] = self.nearest(qk)  # type: ignore[assignment]
         return arcs, dists, points
 
+    def nearest_within(
+        self, p: np.ndarray | Sequence[float], arc: float, reach: float
+    ) -> tuple[float, float, np.ndarray]:
+        """(arc, distance, point) of the contour point nearest to p (3,) among those within reach [m]
+        of arc along the contour.
+
+        Exact on the polyline, like :meth:`nearest`. Where a contour crosses itself (a figure-8),
+        two points far apart in arc are close in space; searching around the last known arc keeps
+        to the branch being followed. A closed contour's window wraps round its start (and is the
+        whole contour once ``2 reach >= length``); an open contour's is clipped to [0, length].
+        """
+        q = np.asarray(p, dtype=float)
+        if q.shape != (3,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"nearest_within() needs a finite point (3,), got {p!r}")
+        if not math.isfinite(arc):
+            raise ValueError(f"nearest_within() needs a finite arc, got {arc}")
+        if not (math.isfinite(reach) and reach >= 0.0):
+            raise ValueError(f"nearest_within() needs a reach >= 0 [m], got {reach}")
+        L = self.length
+        if self.closed and 2.0 * reach >= L:
+            arc_all, dist_all, point_all = self.nearest(q)
+            return float(arc_all), float(dist_all), point_all
+        if self.closed:
+            lo = float(np.mod(arc - reach, L))
+            hi = lo + 2.0 * reach
+            windows = [(lo, min(hi, L))] + ([(0.0, hi - L)] if hi > L else [])
+        else:
+            centre = min(max(arc, 0.0), L)
+            windows = [(max(centre - reach, 0.0), min(centre + reach, L))]
+        n_seg = len(self._seg_len)
+        best: tuple[float, float, np.ndarray] | None = None
+        for a0, a1 in windows:
+            i0 = int(np.clip(np.searchsorted(self._cum, a0, side="right") - 1, 0, n_seg - 1))
+            i1 = int(np.clip(np.searchsorted(self._cum, a1, side="left") - 1, i0, n_seg - 1))
+            i = np.arange(i0, i1 + 1)
+            A = self._ext[i]
+            D = self._ext[i + 1] - A
+            seg_len = self._seg_len[i]
+            # Only the part of each segment inside the window counts (the end segments are cut).
+            f_lo = np.clip((a0 - self._cum[i]) / seg_len, 0.0, 1.0)
+            f_hi = np.clip((a1 - self._cum[i]) / seg_len, 0.0, 1.0)
+            w = q - A
+            f = np.clip(np.einsum("ij,ij->i", w, D) / seg_len**2, f_lo, f_hi)
+            e = w - f[:, None] * D
+            d2 = np.einsum("ij,ij->i", e, e)
+            k = int(np.argmin(d2))
+            dist = math.sqrt(float(d2[k]))
+            if best is None or dist < best[1]:
+                best = (float(self._cum[i[k]] + f[k] * seg_len[k]), dist, A[k] + f[k] * D[k])
+        assert best is not None  # windows is never empty
+        found, dist, point = best
+        if self.closed and found >= L:
+            found -= L
+        return found, dist, point
+
     def progress(self, arc_prev: float, arc_new: float) -> float:
         """Signed arc advance from arc_prev to arc_new [m]; the shorter way round if closed."""
         d = float(arc_new) - float(arc_prev)
@@ -355,7 +422,8 @@ class TouchReading:
 
     ``contact_point`` is the gel centre in B: the camera origin plus delta (z_rest without
     contact) along the optical axis. ``arc`` is the arc length of the contour point nearest to it
-    (NaN when the contour is farther than the gel's half-diagonal), ``path_error`` that distance.
+    (near the previous reading's arc when one was given, see :meth:`TouchWorld.sense`; NaN when
+    the contour is farther than the gel's half-diagonal), ``path_error`` that distance.
     """
 
     contact: bool
@@ -455,13 +523,26 @@ class TouchWorld:
         first = col[ok] == 0
         return s[first], s[~first]
 
-    def sense(self, T_BC: np.ndarray, previous: TouchReading | None = None) -> TouchReading:
+    def sense(
+        self, T_BC: np.ndarray, previous: TouchReading | None = None, max_step_m: float = MAX_STEP_M
+    ) -> TouchReading:
         """Ground-truth touch for the sensor camera pose T_BC (C to B, 4 x 4).
 
         Tie-break when a column crosses the pressing crest more than once (near a corner, on a
         tight curve): the crossing whose v is nearest the previous reading's v on that column,
         when a previous reading in contact is given, else the one nearest the image centre row.
+
+        The reading's arc follows the contour continuously: given a previous reading with a finite
+        arc, the nearest contour point is sought only within ``max_step_m`` (the farthest the gel
+        centre moves between two readings [m]) plus ``ARC_MARGIN_M`` of that arc, so that at a
+        self-crossing it stays on the branch being followed. Without one, or when that window's
+        nearest point is off the gel (the sensor jumped, or followed another branch than the
+        previous arc's), anywhere on the contour. A caller that knows where a run starts may pass
+        ``TouchReading(False, arc=start_arc)`` as the first previous reading, which settles a start
+        on a crossing.
         """
+        if not (math.isfinite(max_step_m) and max_step_m >= 0.0):
+            raise ValueError(f"max_step_m must be a length >= 0 [m], got {max_step_m}")
         R, t = self._pose(T_BC)
         c1, c2 = self._crossings(R, t)
         axis = R[:, 2]
@@ -477,7 +558,11 @@ class TouchWorld:
             xi = np.full(4, np.nan)
             contact_point = t + axis * self._z_rest
             contact = False
-        arc, dist, _ = self.contour.nearest(contact_point)
+        dist = math.inf
+        if previous is not None and math.isfinite(previous.arc):
+            arc, dist, _ = self.contour.nearest_within(contact_point, previous.arc, max_step_m + ARC_MARGIN_M)
+        if dist > self._footprint:  # no previous arc, or the window lost the contour: look anywhere
+            arc, dist, _ = self.contour.nearest(contact_point)
         if dist > self._footprint:
             arc = math.nan
         return TouchReading(contact, s1, s2, xi, float(arc), contact_point, float(dist))

@@ -1,4 +1,4 @@
-"""Closed-loop trials in simulation, and the `vbt run` command around them."""
+"""`vbt run`: simulated trials through the graph in one process, and what it says about bad input."""
 
 import json
 from pathlib import Path
@@ -7,21 +7,28 @@ import numpy as np
 import pytest
 
 from services.cli import main
-from shared.closed_loop import ClosedLoopTrial, TrialSetup, run_trial
-from shared.sim.scenarios import load_scenario
+from services.graph import FEATURE_GRAPH, load_graph
+from services.tools.run import run_trial, trial_graph
 
 BAND = (0.0182, 0.022)
 
 
 def test_decoupled_follows_the_straight_edge() -> None:
-    scenario = load_scenario("straight-edge")
-    result = run_trial(TrialSetup(scenario, "decoupled", trial=1, seed=0, vmax=scenario.vmax_mps))
+    g = trial_graph(load_graph(FEATURE_GRAPH), "straight-edge", "decoupled", trial=1, seed=0, vmax=None)
+    result = run_trial(g)
     m = result.metrics
-    assert m.completed and not m.contact_lost
+    assert result.end_reason == "completed" and m.completed and not m.contact_lost
     assert BAND[0] <= m.delta_range_m[0] and m.delta_range_m[1] <= BAND[1]
     assert m.settling_time_s is not None and m.settling_time_s < 5.0
-    assert m.mean_forward_speed > 0.8 * scenario.vmax_mps
+    assert m.mean_forward_speed > 0.8 * 0.005
     assert m.rmse["r"] < 1e-3
+
+
+def test_a_trial_is_reproducible_and_the_wire_changes_nothing() -> None:
+    g = trial_graph(load_graph(FEATURE_GRAPH), "straight-edge", "vbt-mpc", trial=1, seed=3, vmax=0.02)
+    a, b = run_trial(g), run_trial(g, wire=True)
+    np.testing.assert_array_equal(a.series["xi_true"], b.series["xi_true"])
+    np.testing.assert_array_equal(a.series["twist"], b.series["twist"])
 
 
 def test_a_contour_csv_runs_with_vbt_mpc(tmp_path: Path) -> None:
@@ -52,6 +59,25 @@ def test_a_contour_csv_runs_with_vbt_mpc(tmp_path: Path) -> None:
         assert (out / figure).stat().st_size > 10_000
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--trials", "0"], "--trials must be at least 1"),
+        (["--vmax", "0"], "--vmax must be a positive speed"),
+        (["--vmax", "-0.01"], "--vmax must be a positive speed"),
+        (["--level", "image", "--config", "config/sim.toml"], "not both"),
+        (["--config", "/nonexistent/graph.toml"], "no such graph file"),
+    ],
+)
+def test_bad_arguments_are_clear_errors_and_write_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], message: str
+) -> None:
+    out = tmp_path / "out"
+    assert main(["run", "straight-edge", "--out", str(out), *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_a_malformed_csv_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     csv = tmp_path / "bad.csv"
     csv.write_text("x,y\n0.0,0.0\n0.01,abc\n")
@@ -64,18 +90,20 @@ def test_a_malformed_csv_is_a_clear_error(tmp_path: Path, capsys: pytest.Capture
 def test_losing_contact_stops_the_arm() -> None:
     """The paper's literal depth target (v_zd = delta_d - delta) retreats from the contour; the
     safety monitor must then stop the arm, not keep sending the twist."""
-    scenario = load_scenario("straight-edge")
-    setup = TrialSetup(
-        scenario,
+    g = trial_graph(
+        load_graph(FEATURE_GRAPH),
+        "straight-edge",
         "decoupled",
         trial=1,
         seed=0,
-        vmax=scenario.vmax_mps,
+        vmax=None,
         controller_overrides={"paper_depth_sign": True},
     )
-    loop = ClosedLoopTrial(setup)
-    result = loop.run()
+    result = run_trial(g)
     assert not result.metrics.completed and result.metrics.contact_lost
     assert result.end_reason.startswith("safety stop") or result.end_reason == "contact lost"
-    np.testing.assert_array_equal(loop.arm.commanded_twist, np.zeros(6))
+    # From the first stop on, the arm got zero twists only.
+    stopped = np.flatnonzero(result.series["safety"] == "stopped")
+    assert stopped.size
+    np.testing.assert_array_equal(result.series["twist"][stopped[0] + 1 :], 0.0)
     assert result.metrics.duration_s < 10.0

@@ -1,0 +1,156 @@
+"""estimator: the EKF of section III.C at ``rate_hz`` (50 Hz).
+
+Each tick it propagates the features to now with the sensor twist the newest joint state gives
+(``J_C(q) q_dot``: the arm's measured motion, not the commanded one), applies the measurements
+that arrived at their capture stamps (out of order is fine; a frame stamped ahead of the clock
+waits until the clock passes it, or is dropped if it is more than ``max_future_s`` ahead), and
+publishes the estimate with what the safety monitor needs: the newest frame's stamp, the newest
+contact's, the count of frames in a row without a contour.
+
+Inputs: ``measurement`` (ContourMeasurement, segmenter/measurement), ``joint_state`` (JointState,
+bridge/joint_state). Output: ``estimate`` (FeatureEstimate).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+from pydantic import Field
+
+from shared.estimator import EKFConfig, FeatureEKF
+from shared.kinematics import Gen3Kinematics
+from shared.messages import ContourMeasurement, FeatureEstimate, JointState, ServiceState
+from shared.pipeline.config import NodeConfig
+from shared.pipeline.node import Emit, Emits, Input, Node, Output
+from shared.tactile_model import N_STATES, TactileModel
+
+if TYPE_CHECKING:
+    from services.graph import GraphConfig
+
+
+class EstimatorConfig(NodeConfig):
+    rate_hz: float = Field(50.0, gt=0.0)
+    delayed_update: bool = True  # apply measurements at their capture time (False: at arrival)
+    max_future_s: float = Field(0.5, ge=0.0)  # a frame stamped further ahead than this is dropped
+    max_joint_state_age_s: float = Field(0.1, gt=0.0)  # older: the arm's motion is unknown, no estimate
+    ekf: dict[str, Any] = Field(default_factory=dict)  # EKFConfig fields (noise models, gate)
+
+    def ekf_config(self) -> EKFConfig:
+        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in self.ekf.items()}
+        return EKFConfig(delayed_update=self.delayed_update, **fields)
+
+
+class EstimatorNode(Node):
+    service = "estimator"
+    inputs: ClassVar[Mapping[str, Input]] = {
+        "measurement": Input(ContourMeasurement, "segmenter/measurement", queue=16),
+        "joint_state": Input(JointState, "bridge/joint_state", queue=1, newest_only=True),
+    }
+    outputs: ClassVar[Mapping[str, Output]] = {"estimate": Output(FeatureEstimate)}
+
+    def __init__(self, config: EstimatorConfig, model: TactileModel, kinematics: Gen3Kinematics) -> None:
+        super().__init__(config.rate_hz, config.inputs)
+        self.config = config
+        self.ekf = FeatureEKF(model, config.ekf_config())
+        self.kinematics = kinematics
+        self.pending: list[ContourMeasurement] = []
+        self.joint_state: JointState | None = None
+        self.last_frame_ns: int | None = None
+        self.last_contact_ns: int | None = None
+        self.missing_frames = 0
+        self.frames = 0
+        self.dropped_future = 0
+        self.init_failures = 0
+
+    def on_input(self, port: str, message: Any, now_ns: int) -> Emits:
+        if port == "joint_state":
+            self.joint_state = message
+        else:
+            self.pending.append(message)
+        return []
+
+    def on_timer(self, now_ns: int) -> Emits:
+        js = self.joint_state
+        if js is None or (now_ns - js.header.stamp_ns) / 1e9 > self.config.max_joint_state_age_s:
+            return []  # without the arm's motion no estimate is honest: the controller will stop
+        t = self.seconds(now_ns)
+        nu = self.kinematics.sensor_twist(js.q, js.q_dot)
+        if self.ekf.initialized:
+            self.ekf.predict(t, nu)
+        self._apply_measurements(now_ns, t, nu)
+        return [Emit("estimate", self._estimate(now_ns))]
+
+    def _apply_measurements(self, now_ns: int, t: float, nu: np.ndarray) -> None:
+        due = [m for m in self.pending if m.header.stamp_ns <= now_ns]
+        ahead = [m for m in self.pending if m.header.stamp_ns > now_ns]
+        horizon = now_ns + round(self.config.max_future_s * 1e9)
+        self.pending = [m for m in ahead if m.header.stamp_ns <= horizon]
+        self.dropped_future += len(ahead) - len(self.pending)
+        for m in sorted(due, key=lambda m: m.header.stamp_ns):
+            self.frames += 1
+            stamp = m.header.stamp_ns
+            if self.last_frame_ns is None or stamp > self.last_frame_ns:
+                self.last_frame_ns = stamp
+            if not m.contact:
+                self.missing_frames += 1
+                continue
+            self.missing_frames = 0
+            if self.last_contact_ns is None or stamp > self.last_contact_ns:
+                self.last_contact_ns = stamp
+            y = np.concatenate([m.s1, m.s2])
+            capture_t = self.seconds(stamp)
+            if not self.ekf.initialized:
+                try:
+                    # The first frame starts the filter at its capture time; it then catches up.
+                    self.ekf.initialize(capture_t, y)
+                except ValueError as error:
+                    self.init_failures += 1
+                    self.report_error(f"cannot start from frame {m.header.seq}: {error}")
+                    continue
+                self.ekf.predict(t, nu)
+            else:
+                self.ekf.update(capture_t, y)
+
+    def _estimate(self, now_ns: int) -> FeatureEstimate:
+        if self.ekf.initialized:
+            x, P = self.ekf.estimate()
+            applied = self.ekf.last_update_capture_time
+            applied_ns = None if applied is None else self.stamp(applied)
+        else:
+            x, P, applied_ns = np.full(N_STATES, np.nan), np.full((N_STATES, N_STATES), np.nan), None
+        return FeatureEstimate(
+            header=self.header(now_ns, "sensor"),
+            initialized=self.ekf.initialized,
+            x=x,
+            P=P,
+            last_measurement_stamp_ns=self.last_frame_ns,
+            last_contact_stamp_ns=self.last_contact_ns,
+            missing_frames=self.missing_frames,
+            applied_measurement_stamp_ns=applied_ns,
+        )
+
+    def health_state(self) -> ServiceState:
+        return ServiceState.READY if self.joint_state is not None else ServiceState.STARTING
+
+    def health_details(self) -> dict[str, float | int | str | bool | None]:
+        counts = self.ekf.counts
+        return {
+            "initialized": self.ekf.initialized,
+            "frames": self.frames,
+            "missing_frames": self.missing_frames,
+            "dropped_future": self.dropped_future,
+            "init_failures": self.init_failures,
+            **{f"updates_{k}": v for k, v in counts.items()},
+        }
+
+
+def build(graph: GraphConfig, model: TactileModel | None = None) -> EstimatorNode:
+    return EstimatorNode(graph.estimator, model or TactileModel(), Gen3Kinematics())
+
+
+def main(graph: GraphConfig) -> None:
+    from shared.pipeline.zenoh_executor import run_node
+
+    run_node(build(graph), graph.robot, graph.bus, graph.nodes)

@@ -1,0 +1,99 @@
+"""`vbt router`: the Zenoh router every service of a graph is a client of.
+
+There is no zenohd on PyPI, but a zenoh-python session in router mode is one: it listens on
+``BusConfig.router_listen`` (``--listen`` replaces that) and routes between its clients until
+SIGINT or SIGTERM, then closes and exits 0 within a second.
+
+``vbt router [--config GRAPH] [--listen ENDPOINT ...]``; without ``--config`` the bus is
+:class:`BusConfig`'s defaults (``tcp/127.0.0.1:7447``). Also runnable as ``python -m services.router``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from pydantic import ValidationError
+
+from shared.bus import BusError, describe_session, log, open_session
+from shared.pipeline.config import BusConfig
+
+
+def load_bus(path: Path) -> BusConfig:
+    """The bus of a graph file (TOML, or the JSON `vbt up` writes); ValueError naming the file,
+    the line and the field."""
+    from services.graph import load_graph
+
+    return load_graph(path).bus
+
+
+def with_listen(bus: BusConfig, listen: list[str] | None) -> BusConfig:
+    """``bus`` listening on ``listen`` instead (validated), or as it is when None."""
+    if not listen:
+        return bus
+    return BusConfig.model_validate({**bus.model_dump(), "router_listen": listen})
+
+
+def main(bus: BusConfig, listen: list[str] | None = None) -> None:
+    """Route until SIGINT or SIGTERM (from the main thread). BusError if it cannot listen."""
+    bus = with_listen(bus, listen)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        log(f"{signal.Signals(signum).name}: stopping")
+        stop.set()  # the main thread waits on this, interruptibly
+
+    previous: dict[int, Any] = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with open_session(bus, "router"):
+            log(f"{describe_session(bus, 'router')}")
+            stop.wait()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    log("stopped")
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    try:
+        bus = load_bus(Path(args.config)) if args.config else BusConfig()
+        bus = with_listen(bus, args.listen)
+    except ValidationError as error:
+        print(f"vbt router: --listen: {error.errors()[0]['msg']}", file=sys.stderr)
+        return 2
+    except ValueError as error:
+        print(f"vbt router: {error}", file=sys.stderr)
+        return 2
+    try:
+        main(bus)
+    except BusError as error:
+        print(f"vbt router: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_commands(subparsers: Any) -> None:
+    """Register `vbt router`."""
+    parser = subparsers.add_parser("router", help="run the Zenoh router the services connect to")
+    parser.add_argument("--config", default=None, help="a graph file (its [bus] table is read)")
+    parser.add_argument(
+        "--listen",
+        nargs="+",
+        action="extend",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoints to listen on, e.g. tcp/0.0.0.0:7447 (default: the bus's router_listen)",
+    )
+    parser.set_defaults(func=cmd_router)
+
+
+if __name__ == "__main__":
+    _parser = argparse.ArgumentParser(prog="python -m services.router")
+    add_commands(_parser.add_subparsers(dest="command"))
+    _args = _parser.parse_args(["router", *sys.argv[1:]])
+    sys.exit(_args.func(_args))

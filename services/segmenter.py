@@ -1,0 +1,239 @@
+"""segmenter: tactile frames in, contour measurements out.
+
+For each frame (always the newest: a frame that arrives while one is being processed replaces the
+waiting one) it finds the contour line with ``method`` (NNaLF, section III.C, on the raw RGB; or
+one of the classical EaLF, EaEF, CaEF of section IV.C on the normalised depth image), takes the
+tactile points s1, s2 on the image columns with their depth Z and the features xi = E(s1, s2), and
+publishes them stamped with the frame's capture time, with the covariance of (s1, s2) the
+extractor's noise model gives (the paper's Table I NNaLF figures by default, the EKF's line model:
+``EKFConfig.measurement_covariance``) and the time the frame took. No contour: ``contact`` False,
+NaN arrays.
+
+Depth: the frame's own when it has one (the simulated sensor's); otherwise reconstructed from the
+RGB against a no-contact ``background`` image with the shipped colour-to-gradient model
+(shared/perception/depth_from_rgb.py). Without a background file the first frame received is taken
+as the background (which contact-free image the sensor saw is not knowable here); the health
+answer says so.
+
+A frame of the wrong size, or an extractor that fails, gives no measurement and an error in the
+health answer; the service keeps running. Torch is imported only for NNaLF.
+
+Input: ``frame`` (TactileFrame, sensor/frame; queue 1, newest only). Output: ``measurement``
+(ContourMeasurement).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
+
+import cv2
+import numpy as np
+from pydantic import Field, model_validator
+
+import shared.perception
+from shared.estimator import EKFConfig
+from shared.messages import ContourMeasurement, Header, ServiceState, TactileFrame
+from shared.perception.depth_from_rgb import ColourGradientModel, depth_from_rgb
+from shared.perception.extractors import Extractor, make_extractor, normalise_depth
+from shared.perception.lines import line_to_features
+from shared.pipeline.config import NodeConfig
+from shared.pipeline.node import Emit, Emits, Input, Node, Output
+from shared.tactile_model import TactileModel
+
+COLOUR_MODEL_PATH = Path(shared.perception.__file__).parent / "data" / "colour_to_gradient.npz"
+Method = Literal["nnalf", "ealf", "eaef", "caef"]
+Features = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+if TYPE_CHECKING:
+    from services.graph import GraphConfig
+
+
+class SegmenterConfig(NodeConfig):
+    method: Method = "nnalf"
+    device: Literal["auto", "cpu", "cuda"] = "auto"  # NNaLF's; auto: CUDA when torch sees one
+    threads: int | None = Field(None, ge=1, le=256)  # torch's (NNaLF) and OpenCV's threads; None: as they are
+    weights: str | None = None  # an NNaLF checkpoint (None: the shipped one)
+    background: str | None = None  # a no-contact PNG, for depth from RGB when frames carry no depth
+    # The measurement noise the covariance reports: the paper's Table I NNaLF figures.
+    position_noise_px: float = Field(10.4, gt=0.0)
+    orientation_noise_rad: float = Field(0.034, gt=0.0)
+    depth_noise_m: float = Field(5e-5, gt=0.0)
+
+    @model_validator(mode="after")
+    def _nnalf_only(self) -> SegmenterConfig:
+        if self.method != "nnalf" and self.weights is not None:
+            raise ValueError(f"segmenter.weights are NNaLF's, but method = {self.method!r}")
+        if self.method != "nnalf" and self.device == "cuda":
+            raise ValueError(f"device 'cuda' is NNaLF's; the classical {self.method!r} runs on the CPU")
+        return self
+
+    def noise_model(self) -> EKFConfig:
+        """The line extractor's noise model the covariance comes from."""
+        return EKFConfig(
+            meas_std_offset_px=self.position_noise_px,
+            meas_std_orientation_rad=self.orientation_noise_rad,
+            meas_std_z_m=self.depth_noise_m,
+        )
+
+
+class SegmenterNode(Node):
+    service = "segmenter"
+    inputs: ClassVar[Mapping[str, Input]] = {
+        "frame": Input(TactileFrame, "sensor/frame", queue=1, newest_only=True)
+    }
+    outputs: ClassVar[Mapping[str, Output]] = {"measurement": Output(ContourMeasurement)}
+
+    def __init__(
+        self,
+        config: SegmenterConfig,
+        extractor: Extractor,
+        model: TactileModel,
+        colour_model: ColourGradientModel,
+        background: np.ndarray | None = None,
+        device: str = "cpu",
+    ) -> None:
+        super().__init__(None, config.inputs)
+        self.config = config
+        self.extractor = extractor
+        self.on_rgb = getattr(extractor, "input_kind", "depth") == "rgb"
+        self.model = model
+        self.noise = config.noise_model()
+        self.colour_model = colour_model
+        self.background = background
+        self.background_source = "file" if background is not None else "none (frames with depth need none)"
+        self.device = device
+        self.frames = 0
+        self.measurements = 0
+        self.contacts = 0
+        self.rejected = 0
+        self.failures = 0
+        self.last_failed = False
+        self.processing_time_s: float | None = None
+
+    def on_input(self, port: str, message: Any, now_ns: int) -> Emits:
+        frame: TactileFrame = message
+        self.frames += 1
+        k = self.model.intrinsics
+        h, w = frame.rgb.shape[:2]
+        self.last_failed = True
+        if (w, h) != (k.width, k.height):
+            self.rejected += 1
+            self.report_error(
+                f"frame {frame.header.seq} is {w} x {h} px, not the sensor's {k.width} x {k.height}"
+            )
+            return []
+        start = time.perf_counter()
+        try:
+            found = self._features(frame.rgb, self._depth(frame))
+            elapsed = time.perf_counter() - start
+            measurement = self._measurement(frame.header, found, elapsed)
+        except Exception as error:  # any extractor failure: this frame has no measurement, the next may
+            self.failures += 1
+            problem = f"{type(error).__name__}: {error}"
+            self.report_error(f"frame {frame.header.seq}: {self.config.method} failed: {problem}")
+            return []
+        self.last_failed = False
+        self.processing_time_s = elapsed
+        self.measurements += 1
+        self.contacts += int(measurement.contact)
+        return [Emit("measurement", measurement)]
+
+    def _depth(self, frame: TactileFrame) -> np.ndarray:
+        if frame.depth_m is not None:
+            return frame.depth_m
+        if self.background is None:
+            self.background = np.array(frame.rgb)
+            name = frame.source or f"seq {frame.header.seq}"
+            self.background_source = f"the first frame ({name}), assumed without contact"
+        return depth_from_rgb(frame.rgb, self.background, self.colour_model, self.model.intrinsics)
+
+    def _features(self, rgb: np.ndarray, depth_m: np.ndarray) -> Features | None:
+        if self.on_rgb:
+            return self.extractor.features(rgb, depth_m, self.model)  # type: ignore[attr-defined]
+        line = self.extractor.extract(normalise_depth(depth_m, self.model.intrinsics.z_rest))
+        return None if line is None else line_to_features(line, depth_m, self.model)
+
+    def _measurement(self, frame: Header, found: Features | None, elapsed_s: float) -> ContourMeasurement:
+        header = Header(stamp_ns=frame.stamp_ns, frame_id=frame.frame_id or "gelsight")
+        if found is None:
+            nan3 = np.full(3, np.nan)
+            s1, s2, xi, covariance = nan3, nan3, np.full(4, np.nan), np.full((6, 6), np.nan)
+        else:
+            s1, s2, xi = found
+            # The covariance at the measured line's angle in the image.
+            theta = math.atan2(s2[1] - s1[1], s2[0] - s1[0])
+            covariance = self.noise.measurement_covariance(self.model, theta)
+        return ContourMeasurement(
+            header=header,
+            contact=found is not None,
+            s1=s1,
+            s2=s2,
+            xi=xi,
+            covariance=covariance,
+            processing_time_s=min(elapsed_s, 60.0),
+            method=self.config.method,
+        )
+
+    def health_state(self) -> ServiceState:
+        if self.frames == 0:
+            return ServiceState.STARTING
+        return ServiceState.DEGRADED if self.last_failed else ServiceState.READY
+
+    def health_details(self) -> dict[str, float | int | str | bool | None]:
+        return {
+            "method": self.config.method,
+            "device": self.device,
+            "frames": self.frames,
+            "measurements": self.measurements,
+            "contacts": self.contacts,
+            "rejected": self.rejected,
+            "failures": self.failures,
+            "processing_ms": None
+            if self.processing_time_s is None
+            else round(1e3 * self.processing_time_s, 2),
+            "background": self.background_source,
+        }
+
+
+def load_background(path: str | Path, model: TactileModel) -> np.ndarray:
+    """A no-contact image (RGB uint8) of the sensor's size from a PNG; ValueError otherwise."""
+    p = Path(path).expanduser()
+    bgr = cv2.imread(str(p), cv2.IMREAD_COLOR) if p.is_file() else None
+    if bgr is None:
+        raise ValueError(f"segmenter.background: {p} is not a readable PNG or JPEG image")
+    k = model.intrinsics
+    if bgr.shape[:2] != (k.height, k.width):
+        h, w = bgr.shape[:2]
+        raise ValueError(
+            f"segmenter.background: {p} is {w} x {h} px, not the sensor's {k.width} x {k.height}"
+        )
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def build_segmenter(config: SegmenterConfig, model: TactileModel) -> SegmenterNode:
+    """The segmenter node: the extractor ``config.method`` names (NNaLF's checkpoint loaded, on
+    its device), the colour model for depth from RGB and the background, if given."""
+    if config.threads is not None:
+        cv2.setNumThreads(config.threads)
+    device = "cpu"
+    if config.method == "nnalf":
+        from shared.perception.nnalf import make_nnalf_extractor  # torch only for NNaLF
+
+        nnalf = make_nnalf_extractor(weights=config.weights, threads=config.threads, device=config.device)
+        extractor: Extractor = nnalf
+        device = str(nnalf.segmenter.device)
+    else:
+        extractor = make_extractor(config.method)
+    background = None if config.background is None else load_background(config.background, model)
+    colour_model = ColourGradientModel.load(COLOUR_MODEL_PATH)
+    return SegmenterNode(config, extractor, model, colour_model, background, device)
+
+
+def main(graph: GraphConfig) -> None:
+    from shared.pipeline.zenoh_executor import run_node
+
+    run_node(build_segmenter(graph.segmenter, TactileModel()), graph.robot, graph.bus, graph.nodes)

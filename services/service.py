@@ -1,0 +1,44 @@
+"""`vbt service NAME [--config FILE]`: one service of the graph, as its own process over Zenoh.
+
+This is what `vbt up` starts for each service and what each docker compose container runs. It
+loads the graph (``config/sim.toml`` by default, or the JSON `vbt up` writes), checks that NAME
+is one of its services, and runs that service's ``main``: the node on the Zenoh executor until
+SIGINT or SIGTERM. A bad graph or a service that cannot be built is a clear error (exit 2); a bus
+that cannot be joined exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from services.graph import SERVICES, load_graph
+from shared.bus import BusError
+
+
+def cmd_service(args: argparse.Namespace) -> int:
+    try:
+        graph = load_graph(args.config)
+        if args.name not in graph.nodes:
+            raise ValueError(f"{args.name!r} is not a service of this graph: {', '.join(graph.nodes)}")
+        module = importlib.import_module(f"services.{args.name}")
+        nice = getattr(graph, args.name).nice
+        if nice:
+            os.nice(nice)  # this process yields the CPU to the control path's
+        module.main(graph)
+    except ValueError as error:
+        print(f"vbt service {args.name}: {error}", file=sys.stderr)
+        return 2
+    except BusError as error:
+        print(f"vbt service {args.name}: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    service = sub.add_parser("service", help="run one service of the graph (what `vbt up` starts for each)")
+    service.add_argument("name", choices=SERVICES, help="the service")
+    service.add_argument("--config", default=None, help="the graph (default config/sim.toml)")
+    service.set_defaults(func=cmd_service)

@@ -1,0 +1,570 @@
+"""`vbt up`: the pipeline as one process per service, supervised.
+
+It writes the resolved graph to ``DIR/graph.json``, starts the router and every service of the
+graph (or those named with ``--only``) as ``vbt service NAME --config DIR/graph.json`` children,
+each in its own process group, prefixes each one's log lines with its name, and restarts one that
+dies (after 0.5 s, doubling up to 8 s; a service that stayed up 30 s starts again from 0.5 s),
+counting the restarts. It watches the bus as a client of the router: the referee's progress and
+report (in simulation the run ends by itself when the contour is done), the controller's safety
+states and twists (the stops, the capture-to-twist latency), every service's health (rates).
+
+On Ctrl-C or SIGTERM it stops the services in reverse graph order (the logger, which closes the
+recording, after the others; the router last), waiting a few seconds for each before killing its
+process group, and still writes ``DIR/summary.json``: the referee's trial metrics (those of
+`vbt run`), plus ``services`` (each one's pid, restarts and measured rate), the capture-to-twist
+latency and the safety stops. The logger's recording is ``DIR/*.mcap``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from services.graph import DEFAULT_GRAPH, SERVICES, GraphConfig, load_graph
+from shared.bus import (
+    BusError,
+    OpenCancelledError,
+    RawSample,
+    health_key,
+    open_session,
+    parse_data_key,
+    query_all_health,
+    request,
+    subscribe_robot,
+)
+from shared.messages import (
+    Header,
+    Health,
+    Message,
+    MessageError,
+    RefereeStatus,
+    SafetyStatus,
+    ServiceState,
+    TrialReport,
+    TwistCommand,
+    decode,
+    encode,
+)
+from shared.safety import SafetyMode
+
+BACKOFF_START_S = 0.5
+BACKOFF_MAX_S = 8.0
+HEALTHY_AFTER_S = 30.0  # a child up this long has its back-off reset
+STOP_WAIT_S = 3.0  # SIGTERM, then this long, then SIGKILL
+ROUTER = "router"
+SUPERVISOR = "supervisor"  # its health queryable (restarts, pids) for `vbt status`
+# Each service's main stream: its rate is the service's rate in the summary.
+MAIN_STREAM = {
+    "bridge": "joint_state",
+    "sensor": "frame",
+    "segmenter": "measurement",
+    "features": "measurement",
+    "estimator": "estimate",
+    "controller": "twist",
+    "referee": "status",
+}
+
+
+def _log(text: str) -> None:
+    print(f"[supervisor] {text}", flush=True)
+
+
+# --- children --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Child:
+    """One supervised process: a service (or the router), restarted when it dies."""
+
+    name: str
+    argv: list[str]
+    env: dict[str, str]
+    process: subprocess.Popen[bytes] | None = None
+    restarts: int = 0
+    pids: list[int] = field(default_factory=list)
+    started_at: float = 0.0
+    restart_at: float | None = None
+    backoff_s: float = BACKOFF_START_S
+    exits: list[int] = field(default_factory=list)
+    _reader: threading.Thread | None = None
+
+    def start(self) -> None:
+        self.process = subprocess.Popen(
+            self.argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=self.env,
+            start_new_session=True,  # its own process group: a signal to us is not one to it
+        )
+        self.pids.append(self.process.pid)
+        self.started_at = time.monotonic()
+        self.restart_at = None
+        assert self.process.stdout is not None
+        self._reader = threading.Thread(
+            target=_prefix_lines, args=(self.name, self.process.stdout), name=f"log-{self.name}", daemon=True
+        )
+        self._reader.start()
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.process is None else self.process.pid
+
+    def alive(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+    def check(self, now: float, stopping: bool) -> None:
+        """Notice an exit and schedule (or perform) the restart."""
+        p = self.process
+        if p is None:
+            if self.restart_at is not None and now >= self.restart_at and not stopping:
+                self.restarts += 1
+                _log(f"restarting {self.name} (restart {self.restarts})")
+                self.start()
+            return
+        code = p.poll()
+        if code is None:
+            if now - self.started_at > HEALTHY_AFTER_S:
+                self.backoff_s = BACKOFF_START_S
+            return
+        self.exits.append(code)
+        self.process = None
+        if stopping:
+            return
+        how = f"signal {-code}" if code < 0 else f"code {code}"
+        _log(f"{self.name} exited ({how}); restarting in {self.backoff_s:.1f} s")
+        self.restart_at = now + self.backoff_s
+        self.backoff_s = min(2.0 * self.backoff_s, BACKOFF_MAX_S)
+
+    def stop(self, wait_s: float = STOP_WAIT_S) -> None:
+        """SIGTERM, wait, then SIGKILL the whole process group."""
+        self.restart_at = None
+        p = self.process
+        if p is None:
+            return
+        if p.poll() is None:
+            _signal_group(p.pid, signal.SIGTERM)
+            try:
+                p.wait(timeout=wait_s)
+            except subprocess.TimeoutExpired:
+                _log(f"{self.name} did not stop in {wait_s:.0f} s: killing it")
+        _signal_group(p.pid, signal.SIGKILL)  # anything its group left behind
+        try:
+            p.wait(timeout=wait_s)
+        except subprocess.TimeoutExpired:
+            _log(f"{self.name} (pid {p.pid}) survived SIGKILL")
+        if self._reader is not None:
+            self._reader.join(timeout=1.0)
+        self.exits.append(p.returncode)
+        self.process = None
+
+
+def _signal_group(pid: int, sig: signal.Signals) -> None:
+    try:
+        os.killpg(pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _prefix_lines(name: str, stream: IO[bytes]) -> None:
+    prefix = f"[{name}] "
+    for raw in iter(stream.readline, b""):
+        line = raw.decode("utf-8", errors="replace").rstrip("\n")
+        sys.stdout.write(prefix + line + "\n")
+        sys.stdout.flush()
+    stream.close()
+
+
+def service_argv(name: str, config: Path) -> list[str]:
+    if name == ROUTER:
+        return [sys.executable, "-m", "services.cli", "router", "--config", str(config)]
+    return [sys.executable, "-m", "services.cli", "service", name, "--config", str(config)]
+
+
+def _endpoint_accepts(endpoint: str, timeout_s: float = 0.2) -> bool:
+    """Whether something listens on a tcp/HOST:PORT endpoint."""
+    if not endpoint.startswith("tcp/"):
+        return False
+    host, _, port = endpoint[4:].rpartition(":")
+    host = host.strip("[]") or "127.0.0.1"
+    if host in ("0.0.0.0", "::"):
+        host = "127.0.0.1"
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+# --- watching the bus ---------------------------------------------------------------------------------
+
+
+class BusWatch:
+    """What the supervisor sees on the bus (filled from Zenoh's threads, read under ``lock``)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.report: TrialReport | None = None
+        self.status: RefereeStatus | None = None
+        self.run_start_ns: int | None = None
+        self.latencies_ms: list[float] = []
+        self.stops: list[dict[str, Any]] = []
+        self.safety: SafetyStatus | None = None
+        self._newest_measurement_ns: int | None = None
+        self.rejected = 0
+
+    def on_sample(self, sample: RawSample) -> None:
+        parsed = parse_data_key(sample.key)
+        if parsed is None:
+            return
+        _, service, stream = parsed
+        model = WATCHED.get((service, stream))
+        if model is None:
+            return
+        try:
+            message = decode(model, sample.payload)
+        except MessageError:
+            with self.lock:
+                self.rejected += 1
+            return
+        with self.lock:
+            if isinstance(message, TwistCommand):
+                stamp = message.measurement_stamp_ns
+                newest = self._newest_measurement_ns
+                if stamp is not None and (newest is None or stamp > newest):
+                    self._newest_measurement_ns = stamp  # the first twist built on this frame
+                    self.latencies_ms.append((message.header.stamp_ns - stamp) / 1e6)
+            elif isinstance(message, SafetyStatus):
+                previous = self.safety
+                self.safety = message
+                if message.mode is SafetyMode.STOPPED and (
+                    previous is None or previous.mode is not SafetyMode.STOPPED
+                ):
+                    self.stops.append({"t": self._t(message.since_ns), "reason": message.reason.value})
+            elif isinstance(message, RefereeStatus):
+                if self.run_start_ns is None:
+                    self.run_start_ns = message.header.stamp_ns - round(message.t_s * 1e9)
+                self.status = message
+            elif isinstance(message, TrialReport):
+                self.report = message
+
+    def _t(self, stamp_ns: int) -> float | None:
+        return None if self.run_start_ns is None else round((stamp_ns - self.run_start_ns) / 1e9, 3)
+
+
+WATCHED: dict[tuple[str, str], type[Message]] = {
+    ("controller", "twist"): TwistCommand,
+    ("controller", "safety"): SafetyStatus,
+    ("referee", "status"): RefereeStatus,
+    ("referee", "report"): TrialReport,
+}
+
+
+class Supervisor:
+    """Runs the graph's services as children and watches them (see the module docstring)."""
+
+    def __init__(self, graph: GraphConfig, out: Path, names: Sequence[str]) -> None:
+        self.graph = graph
+        self.out = out
+        self.names = list(names)
+        self.watch = BusWatch()
+        self.children: dict[str, Child] = {}
+        self.rates: dict[str, list[float]] = {n: [] for n in graph.nodes}
+        self.stop_signal: str | None = None
+        self.t_start = time.monotonic()
+        self._wake = threading.Condition()  # a signal wakes a wait for the bus with it
+
+    # --- the run ------------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        self.out.mkdir(parents=True, exist_ok=True)
+        config = self.out / "graph.json"
+        config.write_text(self.graph.to_json())
+        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        code = 0
+        try:
+            if ROUTER in self.names:
+                if any(_endpoint_accepts(e) for e in self.graph.bus.router_listen):
+                    _log(f"a router already listens on {', '.join(self.graph.bus.router_listen)}: using it")
+                else:
+                    self._start(ROUTER, config, env)
+                    if not self._wait_for_router(10.0):
+                        _log("the router did not come up: stopping")
+                        return 1
+            with open_session(
+                self.graph.bus, "tool", cancelled=lambda: self.stop_signal is not None
+            ) as session:
+                # Only the streams it reads (not the frames: 8 MB/s it has no use for).
+                subscribers = [
+                    subscribe_robot(session, self.graph.robot, self.watch.on_sample, pattern=f"{s}/{t}")
+                    for s, t in WATCHED
+                ]
+                queryable = session.declare_queryable(
+                    health_key(self.graph.robot, SUPERVISOR), self._answer_health
+                )
+                try:
+                    for name in self.graph.nodes:
+                        if name in self.names:
+                            self._start(name, config, env)
+                    code = self._supervise(session)
+                    if self.stop_signal is not None:
+                        self._ask_for_report(session)
+                    self._poll_health(session)
+                finally:
+                    self._stop_all()
+                    queryable.undeclare()
+                    for subscriber in subscribers:
+                        subscriber.close()
+        except OpenCancelledError:
+            code = 130
+        except BusError as error:
+            _log(f"cannot join the bus: {error}")
+            code = 1
+        finally:
+            self._stop_all(include_router=True)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        summary = self.summary()
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        self._print_summary(summary)
+        return 130 if self.stop_signal is not None else code
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        if self.stop_signal is None:
+            self.stop_signal = signal.Signals(signum).name
+            _log(f"{self.stop_signal}: stopping the services")
+            with self._wake:
+                self._wake.notify_all()
+
+    def _start(self, name: str, config: Path, env: dict[str, str]) -> None:
+        child = Child(name, service_argv(name, config), env)
+        child.start()
+        self.children[name] = child
+        _log(f"started {name} (pid {child.pid})")
+
+    def _wait_for_router(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        router = self.children[ROUTER]
+        while time.monotonic() < deadline and self.stop_signal is None:
+            if any(_endpoint_accepts(e) for e in self.graph.bus.router_listen):
+                return True
+            router.check(time.monotonic(), stopping=False)
+            time.sleep(0.05)
+        return False
+
+    def _supervise(self, session: Any) -> int:
+        """Until the referee's report, a signal, or (with no referee) forever."""
+        last_health = last_progress = time.monotonic()
+        all_alive_logged = False
+        while self.stop_signal is None:
+            now = time.monotonic()
+            for child in self.children.values():
+                child.check(now, stopping=False)
+            with self.watch.lock:
+                report = self.watch.report
+                status = self.watch.status
+            if report is not None:
+                _log(f"the referee says: {report.end_reason}")
+                return 0
+            if now - last_health >= 2.0:
+                last_health = now
+                alive = self._poll_health(session)
+                if not all_alive_logged and set(self.graph.nodes) <= alive:
+                    all_alive_logged = True
+                    _log(f"every service is up after {now - self.t_start:.1f} s: the run starts")
+            if status is not None and now - last_progress >= 5.0:
+                last_progress = now
+                share = status.progress_m / status.length_m if status.length_m > 0 else 0.0
+                mode = "?" if self.watch.safety is None else self.watch.safety.mode.value
+                _log(f"t {status.t_s:.1f} s: {share:.0%} of {status.length_m * 1e3:.0f} mm, safety {mode}")
+            time.sleep(0.05)
+        return 130
+
+    def _poll_health(self, session: Any) -> set[str]:
+        """Every service's health now: its main stream's measured rate goes into the summary."""
+        try:
+            answers = query_all_health(session, self.graph.robot, 1.0)
+        except Exception as error:  # the bus is going away: keep what was measured
+            _log(f"health query failed: {type(error).__name__}: {error}")
+            return set()
+        with self.watch.lock:
+            running = self.watch.run_start_ns is not None and self.watch.report is None
+        for name, health in answers.items():
+            stream = MAIN_STREAM.get(name)
+            if running and stream is not None and stream in health.rates_hz and name in self.rates:
+                self.rates[name].append(health.rates_hz[stream])
+        return set(answers)
+
+    def _ask_for_report(self, session: Any) -> None:
+        """Interrupted: the referee's metrics of the run so far."""
+        if "referee" not in self.graph.nodes:
+            return
+        try:
+            answer = request(session, self.graph.robot, "referee", "metrics", 2.0)
+        except (TimeoutError, BusError) as error:
+            _log(f"no report from the referee: {error}")
+            return
+        if "metrics" in answer:
+            with self.watch.lock:
+                self.watch.report = TrialReport(
+                    header=Header(stamp_ns=time.time_ns()),
+                    end_reason=answer["end_reason"],
+                    metrics=answer["metrics"],
+                )
+
+    def _answer_health(self, query: Any) -> None:
+        # On a Zenoh thread: nothing may escape.
+        try:
+            details: dict[str, float | int | str | bool | None] = {}
+            for name, child in list(self.children.items()):
+                details[f"restarts.{name}"] = child.restarts
+                details[f"pid.{name}"] = child.pid
+            health = Health(
+                header=Header(stamp_ns=time.time_ns()),
+                service=SUPERVISOR,
+                pid=os.getpid(),
+                state=ServiceState.READY,
+                uptime_s=time.monotonic() - self.t_start,
+                details=details,
+            )
+            query.reply(health_key(self.graph.robot, SUPERVISOR), encode(health))
+        except BaseException as error:
+            with contextlib.suppress(BaseException):
+                _log(f"health answer failed: {type(error).__name__}: {error}")
+
+    def _stop_all(self, include_router: bool = False) -> None:
+        order = [n for n in reversed(self.graph.nodes) if n != "logger"] + ["logger"]
+        if include_router:
+            order.append(ROUTER)
+        for name in order:
+            child = self.children.get(name)
+            if child is not None and (child.process is not None or child.restart_at is not None):
+                child.stop()
+                _log(f"stopped {name}")
+
+    # --- the summary ------------------------------------------------------------------------------
+
+    def summary(self) -> dict[str, Any]:
+        graph = self.graph
+        scenario = graph.scenario()
+        with self.watch.lock:
+            report = self.watch.report
+            latencies = list(self.watch.latencies_ms)
+            stops = list(self.watch.stops)
+        trials = []
+        if report is not None:
+            metrics = dict(report.metrics)
+            metrics.pop("safety_stops", None)
+            trial = graph.simulation.trial if graph.simulation is not None else 1
+            trials.append({"trial": trial, "end_reason": report.end_reason, **metrics})
+        services = {}
+        for name in self.names:
+            child = self.children.get(name)
+            rates = self.rates.get(name) or []
+            services[name] = {
+                "pid": None if child is None else (child.pids[-1] if child.pids else None),
+                "pids": [] if child is None else child.pids,
+                "restarts": 0 if child is None else child.restarts,
+                "rate_hz": float(np.median(rates)) if rates else None,
+            }
+        return {
+            "scenario": None if scenario is None else scenario.name,
+            "controller": graph.controller.name,
+            "vmax": graph.vmax_mps() if scenario is not None or graph.controller.vmax_mps else None,
+            "seed": None if graph.simulation is None else graph.simulation.seed,
+            "level": "image" if "sensor" in graph.nodes else "feature",
+            "interrupted": self.stop_signal,
+            "trials": trials,
+            "services": services,
+            "latency_ms": {"capture_to_twist": percentiles(latencies)},
+            "safety_stops": stops,
+            "recording": sorted(str(p) for p in self.out.glob("*.mcap")),
+            "wall_time_s": round(time.monotonic() - self.t_start, 2),
+        }
+
+    def _print_summary(self, summary: dict[str, Any]) -> None:
+        trial = summary["trials"][0] if summary["trials"] else None
+        if trial is not None:
+            rmse = ", ".join(f"{k} {v:.3g}" for k, v in trial["rmse"].items())
+            _log(f"{trial['end_reason']}, completion {trial['completion']:.0%}, rmse {rmse}")
+        latency = summary["latency_ms"]["capture_to_twist"]
+        if latency["median"] is not None:
+            _log(f"capture to twist: median {latency['median']:.1f} ms, p99 {latency['p99']:.1f} ms")
+        restarts = {n: s["restarts"] for n, s in summary["services"].items() if s["restarts"]}
+        if restarts:
+            _log(f"restarts: {restarts}")
+        if summary["safety_stops"]:
+            _log(f"safety stops: {summary['safety_stops']}")
+        _log(f"summary in {self.out / 'summary.json'}; recording {', '.join(summary['recording']) or 'none'}")
+
+
+def percentiles(values: Sequence[float]) -> dict[str, float | None]:
+    if not values:
+        return {"median": None, "p99": None}
+    a = np.asarray(values, dtype=float)
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))}
+
+
+def parse_only(text: str | None, graph: GraphConfig) -> list[str]:
+    if text is None:
+        return [ROUTER, *graph.nodes]
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n != ROUTER and n not in graph.nodes]
+    if unknown or not names:
+        raise ValueError(
+            f"--only: {unknown or 'nothing'} not in this graph; "
+            f"its services: {', '.join(graph.nodes)} (and router)"
+        )
+    return names
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    up = sub.add_parser("up", help="run the pipeline: the router and one process per service, supervised")
+    up.add_argument("--config", default=None, help=f"the graph (default {DEFAULT_GRAPH.name} in config/)")
+    up.add_argument("--scenario", default=None, help="a scenario name or file (default: the graph's)")
+    up.add_argument("--controller", default=None, choices=("vbt-mpc", "ibvs", "decoupled"))
+    up.add_argument("--vmax", type=float, default=None, help="maximum forward speed [m/s]")
+    up.add_argument(
+        "--trial", type=int, default=None, help="which trial of the scenario (its start, its push)"
+    )
+    up.add_argument("--seed", type=int, default=None)
+    up.add_argument("--out", default=None, help="output folder (default runs/up-SCENARIO-CONTROLLER)")
+    up.add_argument(
+        "--only", default=None, help=f"comma-separated services to start (of {', '.join(SERVICES)}, router)"
+    )
+    up.set_defaults(func=cmd_up)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    try:
+        graph = load_graph(args.config)
+        if args.vmax is not None and not args.vmax > 0:
+            raise ValueError(f"--vmax must be a positive speed [m/s], got {args.vmax}")
+        if args.trial is not None and args.trial < 1:
+            raise ValueError(f"--trial must be at least 1, got {args.trial}")
+        graph = graph.with_changes(scenario=args.scenario, controller=args.controller, vmax_mps=args.vmax)
+        graph = graph.with_changes(trial=args.trial, seed=args.seed) if args.trial or args.seed else graph
+        scenario = graph.scenario()
+        name = "pipeline" if scenario is None else scenario.name
+        out = Path(args.out or f"runs/up-{name}-{graph.controller.name}")
+        graph = graph.with_changes(out_dir=str(out))
+        names = parse_only(args.only, graph)
+    except ValueError as error:
+        print(f"vbt up: {error}", file=sys.stderr)
+        return 2
+    return Supervisor(graph, out, names).run()

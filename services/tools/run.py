@@ -1,0 +1,278 @@
+"""`vbt run`: simulated trials, the graph in one process on simulated time.
+
+Each trial builds the graph's nodes (``config/sim-features.toml`` at feature level, where the
+simulated features stand in for sensor and segmenter; ``config/sim.toml`` at image level, where
+frames are rendered and segmented) and runs them in the in-process executor as fast as the CPU
+allows, until the referee says the run is over. The referee's report is the trial's result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, GraphConfig, build_nodes, load_graph
+from services.referee import RefereeNode
+from shared.controllers import CONTROLLERS
+from shared.pipeline.sim_executor import SimExecutor
+from shared.sim.scenarios import list_scenarios, load_scenario
+from shared.sim.trial import TrialResult
+from shared.tactile_model import FEATURE_NAMES
+
+LEVELS = {"feature": FEATURE_GRAPH, "image": DEFAULT_GRAPH}
+# Simulated time the executor may run past the scenario's limit (the referee ends the run first).
+_GRACE_S = 1.0
+
+
+class SimTrial:
+    """One simulated trial of a graph, built and ready to run in the in-process executor.
+
+    ``nodes`` are the graph's nodes by service name; ``run`` goes to the end of the trial (or to
+    ``until_s`` of simulated time), ``result`` says how it went. Tests reach into the nodes
+    between runs to inject faults.
+    """
+
+    def __init__(self, graph: GraphConfig, wire: bool = False) -> None:
+        if "referee" not in graph.nodes:
+            raise ValueError("a simulated trial needs the referee in the graph's nodes")
+        self.graph = graph
+        self.sim = graph.require_simulation("a simulated trial")
+        self.scenario = self.sim.load_scenario()
+        built = build_nodes(graph)
+        self.nodes = {n.service: n for n in built}
+        self.referee = self.nodes["referee"]
+        assert isinstance(self.referee, RefereeNode)
+        self.executor = SimExecutor(
+            built, graph.sim_links(), seed=[self.sim.seed, self.sim.trial, 2], wire=wire
+        )
+        self.wall_time_s = 0.0
+
+    def run(
+        self,
+        until_s: float | None = None,
+        on_progress: Callable[[float, float], None] | None = None,
+    ) -> None:
+        """Run to the end of the trial (the referee's verdict), or to ``until_s`` [s]."""
+        referee = self.referee
+        last = [-1.0]
+
+        def progress(_: int) -> None:
+            if on_progress is not None and referee.progress > last[0] + 1e-4:
+                last[0] = referee.progress
+                on_progress(referee.progress, referee.followable_length)
+
+        end = self.scenario.max_duration_s + _GRACE_S if until_s is None else until_s
+        start = time.perf_counter()
+        self.executor.run(end, stop=lambda: referee.done, after_event=progress)
+        self.wall_time_s += time.perf_counter() - start
+
+    def close(self) -> None:
+        self.executor.close()
+
+    def result(self) -> TrialResult:
+        referee = self.referee
+        return TrialResult(
+            scenario=self.scenario.name,
+            controller=self.graph.controller.name,
+            trial=self.sim.trial,
+            seed=self.sim.seed,
+            vmax=self.graph.vmax_mps(),
+            metrics=referee.metrics(),
+            series=referee.series(),
+            contour_points=referee.world.contour.points.copy(),
+            xi_desired=self.graph.xi_desired(),
+            end_reason=referee.end_reason or "not finished",
+            wall_time_s=self.wall_time_s,
+        )
+
+
+def run_trial(
+    graph: GraphConfig,
+    on_progress: Callable[[float, float], None] | None = None,
+    wire: bool = False,
+) -> TrialResult:
+    """One trial of the graph's simulation (its scenario, trial and seed) in one process.
+
+    ``on_progress(covered_m, length_m)`` is called as the referee's progress grows; ``wire``
+    sends every message through the wire format, as over Zenoh.
+    """
+    trial = SimTrial(graph, wire)
+    try:
+        trial.run(on_progress=on_progress)
+    finally:
+        trial.close()
+    return trial.result()
+
+
+def trial_graph(
+    base: GraphConfig,
+    scenario: str,
+    controller: str,
+    trial: int,
+    seed: int,
+    vmax: float | None,
+    delayed_update: bool = True,
+    controller_overrides: dict[str, Any] | None = None,
+    out_dir: str | None = None,
+) -> GraphConfig:
+    """The base graph set up for one trial (the command line's choices)."""
+    graph = base.with_changes(
+        scenario=scenario, controller=controller, trial=trial, seed=seed, vmax_mps=vmax, out_dir=out_dir
+    )
+    data = graph.model_dump(mode="json")
+    data["estimator"]["delayed_update"] = delayed_update
+    data["controller"]["overrides"] = {**data["controller"]["overrides"], **(controller_overrides or {})}
+    return GraphConfig.model_validate(data)
+
+
+def run_trials(
+    scenario_arg: str,
+    controller: str,
+    trials: int | None,
+    vmax: float | None,
+    seed: int,
+    progress: bool = True,
+    delayed_update: bool = True,
+    controller_overrides: dict[str, Any] | None = None,
+    level: str = "feature",
+    graph: GraphConfig | None = None,
+    out_dir: str | None = None,
+) -> list[TrialResult]:
+    """Trials 1..N of a scenario (N: ``trials`` or the scenario's) with one controller."""
+    scenario = load_scenario(scenario_arg)
+    n_trials = trials if trials is not None else scenario.trials
+    if n_trials < 1:
+        raise ValueError(f"--trials must be at least 1, got {n_trials}")
+    if vmax is not None and not vmax > 0:
+        raise ValueError(f"--vmax must be a positive speed [m/s], got {vmax}")
+    base = graph if graph is not None else load_graph(LEVELS[level])
+    results = []
+    for trial in range(1, n_trials + 1):
+        g = trial_graph(
+            base, scenario_arg, controller, trial, seed, vmax, delayed_update, controller_overrides, out_dir
+        )
+        bar = tqdm(
+            total=1.0,
+            desc=f"{scenario.name} {controller} trial {trial}/{n_trials}",
+            disable=not progress,
+            leave=True,
+            mininterval=0.5,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}]",
+        )
+
+        def advance(covered: float, length: float, bar: tqdm = bar) -> None:
+            share = round(min(max(covered / length, 0.0), 1.0), 3) if length > 0 else 0.0
+            if share > bar.n:
+                bar.update(share - bar.n)  # tqdm rate-limits the redraws itself
+
+        result = run_trial(g, on_progress=advance)
+        bar.set_postfix_str(result.end_reason)
+        bar.close()
+        results.append(result)
+    return results
+
+
+def summary_json(results: list[TrialResult]) -> dict[str, Any]:
+    """What `summary.json` holds: the run's settings, each trial's metrics, and their aggregate."""
+    first = results[0]
+    trials = [{"trial": r.trial, "end_reason": r.end_reason, **r.metrics.to_json()} for r in results]
+    completed = [r for r in results if r.metrics.completed]
+    return {
+        "scenario": first.scenario,
+        "controller": first.controller,
+        "vmax": first.vmax,
+        "seed": first.seed,
+        "trials": trials,
+        "aggregate": {
+            "completed": len(completed),
+            "trials": len(results),
+            "rmse_mean": {
+                name: float(np.mean([r.metrics.rmse[name] for r in results])) for name in FEATURE_NAMES
+            },
+            "settling_time_s_mean": _mean_or_none([r.metrics.settling_time_s for r in results]),
+            "mean_forward_speed_mean": _mean_or_none([r.metrics.mean_forward_speed for r in results]),
+            "solve_time_ms_p99_max": max(r.metrics.solve_time_ms["p99"] for r in results),
+            "realtime_factor": float(
+                sum(r.metrics.duration_s for r in results) / max(sum(r.wall_time_s for r in results), 1e-9)
+            ),
+        },
+    }
+
+
+def _mean_or_none(values: list[float | None]) -> float | None:
+    present = [v for v in values if v is not None]
+    return float(np.mean(present)) if present and len(present) == len(values) else None
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from services.tools.figures import write_trial_figures
+
+    if args.config is not None and args.level is not None:
+        print("vbt run: give --level or --config, not both (a graph file says its level)", file=sys.stderr)
+        return 2
+    try:
+        graph = load_graph(args.config) if args.config is not None else None
+        if args.trials is not None and args.trials < 1:
+            raise ValueError(f"--trials must be at least 1, got {args.trials}")
+        if args.vmax is not None and not args.vmax > 0:
+            raise ValueError(f"--vmax must be a positive speed [m/s], got {args.vmax}")
+        scenario = load_scenario(args.scenario)
+        out = Path(args.out or f"runs/{scenario.name}-{args.controller}")
+        results = run_trials(
+            args.scenario,
+            args.controller,
+            args.trials,
+            args.vmax,
+            args.seed,
+            level=args.level or "feature",
+            graph=graph,
+            out_dir=str(out / "recording"),
+        )
+    except (ValueError, FileNotFoundError) as error:
+        print(f"vbt run: {error}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summary_json(results)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    title = f"{summary['scenario']}, {args.controller}, vmax {summary['vmax'] * 100:.2f} cm/s"
+    write_trial_figures(results, results[0].xi_desired, out, title)
+    agg = summary["aggregate"]
+    print(f"{agg['completed']}/{agg['trials']} trials completed; results in {out}/summary.json")
+    for t in summary["trials"]:
+        rmse = ", ".join(f"{k} {v:.3g}" for k, v in t["rmse"].items())
+        settle = "never" if t["settling_time_s"] is None else f"{t['settling_time_s']:.2f} s"
+        print(
+            f"  trial {t['trial']}: {t['end_reason']}, completion {t['completion']:.0%}, "
+            f"settled {settle}, rmse {rmse}"
+        )
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    run = sub.add_parser("run", help="follow a contour in simulation (one process, simulated time)")
+    run.add_argument(
+        "scenario", help=f"a scenario name ({', '.join(list_scenarios())}), a scenario file or a contour CSV"
+    )
+    run.add_argument("--controller", default="vbt-mpc", choices=sorted(CONTROLLERS))
+    run.add_argument("--trials", type=int, default=None, help="number of trials (default: the scenario's)")
+    run.add_argument(
+        "--vmax", type=float, default=None, help="maximum forward speed [m/s] (default: the scenario's)"
+    )
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument(
+        "--level",
+        choices=sorted(LEVELS),
+        default=None,
+        help="feature (default): simulated features; image: rendered frames through the segmenter",
+    )
+    run.add_argument("--config", default=None, help="a graph file instead of the level's (config/*.toml)")
+    run.add_argument("--out", default=None, help="output folder (default runs/SCENARIO-CONTROLLER)")
+    run.set_defaults(func=cmd_run)

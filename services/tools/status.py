@@ -1,0 +1,137 @@
+"""`vbt status` and `vbt resume`: look at a running pipeline, and let it move again after a stop.
+
+Both join the bus as a client of the graph's router (``config/sim.toml`` by default, ``--config``
+for another graph, e.g. the ``DIR/graph.json`` that `vbt up` writes).
+
+- ``vbt status [--json] [--require NAME ...]``: each service's liveliness and health (its state,
+  rates, counts of rejected inputs, latest errors), and, when `vbt up` runs it, its pid and
+  restarts. With ``--json``: ``{"services": {NAME: {"alive", "pid", "restarts", "health"}}}``.
+  Exit 1 if a ``--require``d service is not alive (docker compose's health checks), or when the
+  bus cannot be reached.
+- ``vbt resume``: asks the controller to resume after a safety stop (a real-robot graph resumes
+  only on request). It says whether it resumed, or what still blocks it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
+from shared.bus import BusError, alive_services, open_session, query_all_health, request
+from shared.messages import Health
+
+TOOL_TIMEOUT_S = 2.0
+SUPERVISOR = "supervisor"
+
+
+def _tool_graph(path: str | None) -> GraphConfig:
+    graph = load_graph(path)
+    data = graph.model_dump(mode="json")
+    data["bus"]["connect_timeout_s"] = TOOL_TIMEOUT_S  # a tool does not wait for a router forever
+    return GraphConfig.model_validate(data)
+
+
+def _health_json(health: Health | None) -> dict[str, Any] | None:
+    if health is None:
+        return None
+    return health.model_dump(mode="json", exclude={"header"})
+
+
+def collect_status(graph: GraphConfig, timeout_s: float = 1.0) -> dict[str, Any]:
+    """What `vbt status --json` prints (BusError when the bus cannot be joined)."""
+    with open_session(graph.bus, "tool") as session:
+        alive = alive_services(session, graph.robot, timeout_s)
+        health = query_all_health(session, graph.robot, timeout_s)
+    supervisor = health.pop(SUPERVISOR, None)
+    details = {} if supervisor is None else supervisor.details
+    names = [*graph.nodes, *sorted((alive | set(health)) - set(graph.nodes) - {SUPERVISOR})]
+    services = {}
+    for name in names:
+        h = health.get(name)
+        restarts = details.get(f"restarts.{name}")
+        services[name] = {
+            "alive": name in alive,
+            "pid": h.pid if h is not None else details.get(f"pid.{name}"),
+            "restarts": int(restarts) if isinstance(restarts, int | float) else None,
+            "health": _health_json(h),
+        }
+    return {"robot": graph.robot, "supervised": supervisor is not None, "services": services}
+
+
+def _table(status: dict[str, Any]) -> str:
+    rows = [f"robot {status['robot']}" + (" (under vbt up)" if status["supervised"] else "")]
+    rows.append(
+        f"{'service':<11} {'alive':<6} {'state':<9} {'pid':>7} {'restarts':>8}  rates [Hz], rejected, errors"
+    )
+    for name, s in status["services"].items():
+        h = s["health"] or {}
+        rates = ", ".join(f"{k} {v:.1f}" for k, v in h.get("rates_hz", {}).items())
+        rejected = sum(h.get("rejected", {}).values()) if h else 0
+        errors = h.get("errors", [])
+        tail = rates + (f"; {rejected} rejected" if rejected else "") + (f"; {errors[-1]}" if errors else "")
+        rows.append(
+            f"{name:<11} {'yes' if s['alive'] else 'NO':<6} {h.get('state', '-'):<9} "
+            f"{s['pid'] if s['pid'] is not None else '-':>7} "
+            f"{s['restarts'] if s['restarts'] is not None else '-':>8}  {tail}"
+        )
+    return "\n".join(rows)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    try:
+        graph = _tool_graph(args.config)
+        status = collect_status(graph, args.timeout)
+    except ValueError as error:
+        print(f"vbt status: {error}", file=sys.stderr)
+        return 2
+    except BusError as error:
+        print(f"vbt status: {error} (is the pipeline up? `vbt up` starts it)", file=sys.stderr)
+        return 1
+    print(json.dumps(status, indent=2) if args.json else _table(status))
+    missing = [n for n in args.require or () if not status["services"].get(n, {}).get("alive")]
+    if missing:
+        print(f"vbt status: not alive: {', '.join(missing)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_resume(args: argparse.Namespace) -> int:
+    try:
+        graph = _tool_graph(args.config)
+        with open_session(graph.bus, "tool") as session:
+            answer = request(session, graph.robot, "controller", "resume", args.timeout)
+    except ValueError as error:
+        print(f"vbt resume: {error}", file=sys.stderr)
+        return 2
+    except (BusError, TimeoutError) as error:
+        print(f"vbt resume: {error}", file=sys.stderr)
+        return 1
+    if "error" in answer:
+        print(f"vbt resume: the controller failed: {answer['error']}", file=sys.stderr)
+        return 1
+    if answer.get("resumes"):
+        print("resumed: the controller moves the arm again")
+        return 0
+    if answer.get("mode") == "running":
+        print("the controller is running: nothing to resume")
+        return 0
+    print(f"not resumed ({answer.get('mode')}): {answer.get('blocked_by')}")
+    return 1
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    status = sub.add_parser("status", help="each service's liveliness and health on the bus")
+    status.add_argument("--config", default=None, help=f"the graph (default config/{DEFAULT_GRAPH.name})")
+    status.add_argument("--json", action="store_true", help="print JSON")
+    status.add_argument(
+        "--require", nargs="+", default=None, metavar="NAME", help="exit 1 unless these are alive"
+    )
+    status.add_argument("--timeout", type=float, default=1.0, help="how long to wait for answers [s]")
+    status.set_defaults(func=cmd_status)
+    resume = sub.add_parser("resume", help="let the controller move the arm again after a safety stop")
+    resume.add_argument("--config", default=None, help=f"the graph (default config/{DEFAULT_GRAPH.name})")
+    resume.add_argument("--timeout", type=float, default=2.0, help="how long to wait for the controller [s]")
+    resume.set_defaults(func=cmd_resume)

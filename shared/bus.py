@@ -1,0 +1,668 @@
+"""Everything Zenoh: key names, session configs, typed publishers and subscribers, tool helpers.
+
+Keys (``KEY_ROOT`` = ``vbt``):
+
+- data: ``vbt/<robot>/<service>/<stream>`` (no ``@``: Zenoh reserves it);
+- liveliness tokens: ``vbt/<robot>/alive/<service>`` (declared once a node has started: alive
+  means ready);
+- the health queryable: ``vbt/<robot>/<service>/health`` (answers :class:`Health`);
+- request queryables: ``vbt/<robot>/<service>/<request>`` (answer a msgpack map).
+
+``alive`` is therefore no service name, and ``health`` no stream or request name.
+
+Threads: Zenoh calls subscribers' and queryables' callbacks on its own threads. Every callback
+here catches everything (an exception must never reach Zenoh), does as little as it can (copy
+the bytes into a bounded queue, notify a condition) and leaves decoding to the consumer's thread.
+
+Exit: a process with an open session and a declared callback subscriber or queryable hangs at
+exit, so sessions are only handed out by :func:`open_session` (a context manager that closes).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any, Generic, Literal, TypeVar
+
+import msgpack
+import zenoh
+
+from shared.messages import Health, Message, MessageError, decode, encode
+from shared.pipeline.config import BusConfig, check_robot_name
+from shared.pipeline.node import NS, StreamKind
+
+KEY_ROOT = "vbt"
+ALIVE = "alive"  # the key segment of liveliness tokens (so no service may be called that)
+HEALTH = "health"  # the health queryable's last segment (so no stream or request may be)
+
+Role = Literal["service", "router", "tool"]
+M = TypeVar("M", bound=Message)
+
+# Clients retry their router this often while they wait for it (and after losing it): a client
+# started before its router then joins within about 0.2 to 1 s of it coming up.
+RETRY_PERIOD_INIT_MS = 200
+RETRY_PERIOD_MAX_MS = 1000
+
+# How each kind of stream travels (see StreamKind): commands first and never dropped; states
+# never dropped; frames dropped rather than queued when a subscriber falls behind.
+STREAM_QOS: dict[StreamKind, tuple[zenoh.Priority, zenoh.CongestionControl]] = {
+    StreamKind.COMMAND: (zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK),
+    StreamKind.STATE: (zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK),
+    StreamKind.FRAME: (zenoh.Priority.DATA, zenoh.CongestionControl.DROP),
+}
+
+
+class BusError(RuntimeError):
+    """The bus could not be joined, or a peer answered with an error."""
+
+
+class OpenCancelledError(BusError):
+    """Opening a session was given up (``cancelled()`` became true while it waited)."""
+
+
+# --- keys ------------------------------------------------------------------------------------------
+
+
+def check_name(name: str, what: str = "name") -> str:
+    """A key segment: letters, digits, '-', '_' (no '/', '*', '$', '@' or '#'); ValueError otherwise."""
+    if not name or not all(c.isalnum() or c in "-_" for c in name) or not name.isascii():
+        raise ValueError(f"a {what} is ASCII letters, digits, '-', '_', got {name!r}")
+    return name
+
+
+def check_service_name(service: str) -> str:
+    check_name(service, "service name")
+    if service == ALIVE:
+        raise ValueError(f"{ALIVE!r} is reserved for liveliness keys; it is no service name")
+    return service
+
+
+def check_stream_name(stream: str, what: str = "stream name") -> str:
+    check_name(stream, what)
+    if stream == HEALTH:
+        raise ValueError(f"{HEALTH!r} is the health queryable's key; it is no {what}")
+    return stream
+
+
+def robot_prefix(robot: str) -> str:
+    return f"{KEY_ROOT}/{check_robot_name(robot)}"
+
+
+def data_key(robot: str, service: str, stream: str) -> str:
+    """``vbt/<robot>/<service>/<stream>``."""
+    return f"{robot_prefix(robot)}/{check_service_name(service)}/{check_stream_name(stream)}"
+
+
+def source_key(robot: str, source: str) -> str:
+    """The data key of a stream reference ``"service/stream"`` (a node's input source)."""
+    service, _, stream = source.partition("/")
+    return data_key(robot, service, stream)
+
+
+def alive_key(robot: str, service: str) -> str:
+    """``vbt/<robot>/alive/<service>``: the liveliness token of a ready service."""
+    return f"{robot_prefix(robot)}/{ALIVE}/{check_service_name(service)}"
+
+
+def alive_pattern(robot: str) -> str:
+    """Every liveliness token of a robot."""
+    return f"{robot_prefix(robot)}/{ALIVE}/*"
+
+
+def health_key(robot: str, service: str) -> str:
+    """``vbt/<robot>/<service>/health``."""
+    return f"{robot_prefix(robot)}/{check_service_name(service)}/{HEALTH}"
+
+
+def request_key(robot: str, service: str, request: str) -> str:
+    """``vbt/<robot>/<service>/<request>`` (e.g. ``vbt/sim/controller/resume``)."""
+    return f"{robot_prefix(robot)}/{check_service_name(service)}/{check_stream_name(request, 'request name')}"
+
+
+def robot_pattern(robot: str, pattern: str = "**") -> str:
+    """``vbt/<robot>/<pattern>``: every data key of a robot by default."""
+    return f"{robot_prefix(robot)}/{pattern}"
+
+
+def parse_data_key(key: str) -> tuple[str, str, str] | None:
+    """(robot, service, stream) of a data key; None for anything else."""
+    parts = key.split("/")
+    if len(parts) != 4 or parts[0] != KEY_ROOT or parts[2] == ALIVE:
+        return None
+    return parts[1], parts[2], parts[3]
+
+
+# --- sessions --------------------------------------------------------------------------------------
+
+
+def _timeout_ms(seconds: float) -> int:
+    return -1 if seconds < 0 else round(seconds * 1000)
+
+
+def zenoh_config(bus: BusConfig, role: Role) -> zenoh.Config:
+    """The Zenoh configuration of a session in ``role``.
+
+    - ``router``: router mode, listening on ``bus.router_listen`` (an endpoint in use fails at
+      once), connecting to nothing.
+    - ``service`` or ``tool`` with ``bus.mode = "client"``: a client of the routers at
+      ``bus.connect``; ``open`` waits up to ``bus.connect_timeout_s`` for one (negative: forever),
+      retrying every 0.2 to 1 s, and fails after that.
+    - ``service`` with ``bus.mode = "peer"``: a peer listening on ``bus.listen`` and connecting to
+      ``bus.connect`` in the background, retrying forever (peers may start in any order).
+    - ``tool`` with ``bus.mode = "peer"``: a peer that listens nowhere and waits up to
+      ``connect_timeout_s`` for one of ``bus.connect`` (a tool alone on the bus sees nothing).
+
+    Multicast scouting is off everywhere: sessions meet only where they are told to. The scouting
+    delay is 0: without multicast it only made ``open`` wait half a second.
+    """
+    retry = {
+        "period_init_ms": RETRY_PERIOD_INIT_MS,
+        "period_max_ms": RETRY_PERIOD_MAX_MS,
+        "period_increase_factor": 2,
+    }
+    config: dict[str, Any] = {"scouting": {"multicast": {"enabled": False}, "delay": 0}}
+    if role == "router":
+        config["mode"] = "router"
+        config["listen"] = {"endpoints": list(bus.router_listen), "timeout_ms": 0, "exit_on_failure": True}
+        config["connect"] = {"endpoints": []}
+    elif role in ("service", "tool"):
+        connect: dict[str, Any] = {"endpoints": list(bus.connect), "retry": retry}
+        if bus.mode == "peer" and role == "service":
+            connect |= {"timeout_ms": -1, "exit_on_failure": False}  # -1 + no exit: in the background
+            listen = list(bus.listen)
+        else:
+            connect |= {"timeout_ms": _timeout_ms(bus.connect_timeout_s), "exit_on_failure": True}
+            listen = []
+        config["mode"] = bus.mode
+        config["connect"] = connect
+        config["listen"] = {"endpoints": listen, "timeout_ms": 0, "exit_on_failure": True}
+    else:
+        raise ValueError(f"a session's role is 'service', 'router' or 'tool', got {role!r}")
+    return zenoh.Config.from_json5(json.dumps(config))
+
+
+def describe_session(bus: BusConfig, role: Role) -> str:
+    """How a session of ``role`` joins the bus, in words (for logs and errors)."""
+    if role == "router":
+        return f"router listening on {', '.join(bus.router_listen)}"
+    if bus.mode == "client":
+        wait = "forever" if bus.connect_timeout_s < 0 else f"{bus.connect_timeout_s:g} s"
+        return f"client of {', '.join(bus.connect)} (waiting {wait})"
+    listen, connect = ", ".join(bus.listen) or "nothing", ", ".join(bus.connect) or "nothing"
+    return f"peer listening on {listen}, connecting to {connect}"
+
+
+def _open_interruptibly(
+    config: zenoh.Config, wake: threading.Condition | None, cancelled: Callable[[], bool] | None
+) -> zenoh.Session:
+    """``zenoh.open`` on a helper thread, so that a signal (which Python handles only in the main
+    thread, between bytecodes, never during a Rust call) or ``cancelled()`` can end the wait
+    (OpenCancelledError). A session opened after the wait was given up is closed by the helper."""
+    cond = wake if wake is not None else threading.Condition()
+    box: dict[str, Any] = {}
+
+    def opener() -> None:
+        try:
+            session: zenoh.Session | None = zenoh.open(config)
+            error = None
+        except BaseException as e:  # ZError, or anything: hand it to the waiter
+            session, error = None, e
+        with cond:
+            abandoned = bool(box.get("abandoned"))
+            if not abandoned:
+                box["session"], box["error"], box["done"] = session, error, True
+                cond.notify_all()
+        if abandoned and session is not None:
+            session.close()  # outside the lock: closing may wait on Zenoh's threads
+
+    threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
+    try:
+        with cond:
+            while not box.get("done"):
+                if cancelled is not None and cancelled():
+                    box["abandoned"] = True
+                    raise OpenCancelledError("opening the session was cancelled")
+                cond.wait()
+    except BaseException:
+        with cond:
+            box["abandoned"] = True
+            opened = box.pop("session", None)
+        if opened is not None:
+            opened.close()
+        raise
+    if box["error"] is not None:
+        raise box["error"]
+    return box["session"]
+
+
+@contextlib.contextmanager
+def open_session(
+    bus: BusConfig,
+    role: Role,
+    *,
+    wake: threading.Condition | None = None,
+    cancelled: Callable[[], bool] | None = None,
+) -> Iterator[zenoh.Session]:
+    """A Zenoh session for ``role`` (see :func:`zenoh_config`), closed on exit.
+
+    Raises :class:`BusError` when the session cannot be opened (no router within the timeout, an
+    endpoint in use). While it waits, a signal still interrupts it; with ``wake`` and
+    ``cancelled`` another thread can give up the wait too: it notifies ``wake`` once
+    ``cancelled()`` is true, and :class:`OpenCancelledError` is raised.
+    """
+    try:
+        session = _open_interruptibly(zenoh_config(bus, role), wake, cancelled)
+    except zenoh.ZError as error:
+        raise BusError(f"cannot join the bus as {describe_session(bus, role)}: {error}") from None
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+# --- bookkeeping -----------------------------------------------------------------------------------
+
+
+class RateMeter:
+    """Events per second over the last ``window_s`` (0 once they stop). One thread only."""
+
+    def __init__(self, window_s: float = 5.0, maxlen: int = 4096) -> None:
+        self.window_ns = round(window_s * NS)
+        self._times: deque[int] = deque(maxlen=maxlen)
+
+    def tick(self, t_ns: int | None = None) -> None:
+        self._times.append(time.monotonic_ns() if t_ns is None else t_ns)
+
+    def rate_hz(self, now_ns: int | None = None) -> float:
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        cutoff = now - self.window_ns
+        n = 0
+        for t in reversed(self._times):
+            if t < cutoff:
+                break
+            n += 1
+        if n == len(self._times):
+            # Everything kept is within the window (early on, or saturated): the rate since the
+            # oldest event, so that a young stream reads its rate, not its rate times its age.
+            span = now - self._times[0] if n else 0
+            return (n - 1) * NS / span if n >= 2 and span > 0 else 0.0
+        return n * NS / self.window_ns
+
+
+class OnceLog:
+    """Prints each distinct problem to stderr once (a handler failing at 50 Hz must not flood)."""
+
+    def __init__(self, limit: int = 64) -> None:
+        self._seen: set[object] = set()
+        self._limit = limit
+        self._lock = threading.Lock()
+
+    def first(self, key: object) -> bool:
+        with self._lock:
+            if key in self._seen or len(self._seen) >= self._limit:
+                return False
+            self._seen.add(key)
+            return True
+
+
+def log(text: str) -> None:
+    """A plain line on stderr (the supervisor prefixes the service's name)."""
+    try:
+        print(text, file=sys.stderr, flush=True)
+    except Exception:  # a closed stderr, or a print a signal handler interrupted: never fatal
+        pass
+
+
+# --- publishing ------------------------------------------------------------------------------------
+
+
+class Publisher(Generic[M]):
+    """A typed publisher: priority and congestion control from the stream's kind, the header's
+    ``seq`` numbered per stream, counts and a measured rate. ``put`` from one thread."""
+
+    def __init__(
+        self, session: zenoh.Session, key: str, message: type[M], kind: StreamKind = StreamKind.STATE
+    ) -> None:
+        priority, congestion = STREAM_QOS[kind]
+        self.key = key
+        self.message = message
+        self.kind = kind
+        self.seq = 0
+        self.published = 0
+        self.rate = RateMeter()
+        self._publisher = session.declare_publisher(key, priority=priority, congestion_control=congestion)
+
+    @property
+    def priority(self) -> zenoh.Priority:
+        return self._publisher.priority
+
+    @property
+    def congestion_control(self) -> zenoh.CongestionControl:
+        return self._publisher.congestion_control
+
+    @property
+    def matched(self) -> bool:
+        """Whether some subscriber matches the key now (a tool may wait for one before putting)."""
+        return self._publisher.matching_status
+
+    def put(self, message: M) -> None:
+        """Number and publish ``message`` (TypeError if it is not of the stream's type)."""
+        if not isinstance(message, self.message):
+            raise TypeError(f"{self.key} carries {self.message.__name__}, not {type(message).__name__}")
+        # As the simulated executor does: the publisher numbers the stream, in the message itself.
+        message.header.seq = self.seq
+        payload = encode(message)
+        self._publisher.put(payload)
+        self.seq += 1
+        self.published += 1
+        self.rate.tick()
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._publisher.undeclare()
+
+
+# --- subscribing -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RawSample:
+    key: str
+    payload: bytes
+    received_ns: int  # wall clock at arrival
+
+
+class SampleQueue:
+    """A bounded queue filled from Zenoh's threads: when full, the oldest item goes (and is
+    counted). Waiting uses ``condition`` (one condition may serve many queues)."""
+
+    def __init__(self, maxlen: int, condition: threading.Condition | None = None) -> None:
+        if maxlen < 1:
+            raise ValueError(f"a queue holds at least one item, got {maxlen}")
+        self.condition = condition if condition is not None else threading.Condition()
+        self._items: deque[RawSample] = deque(maxlen=maxlen)
+        self.received = 0  # items that arrived
+        self.dropped = 0  # items pushed out, unread, by newer ones
+
+    def push(self, item: RawSample) -> None:
+        with self.condition:
+            if len(self._items) == self._items.maxlen:
+                self.dropped += 1
+            self._items.append(item)
+            self.received += 1
+            self.condition.notify_all()
+
+    def pop(self) -> RawSample | None:
+        with self.condition:
+            return self._items.popleft() if self._items else None
+
+    def get(self, timeout_s: float | None = None) -> RawSample | None:
+        """The oldest item, waiting up to ``timeout_s`` (None: forever) for one; None on timeout."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        with self.condition:
+            while not self._items:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None
+                self.condition.wait(remaining)
+            return self._items.popleft()
+
+    def drain(self) -> list[RawSample]:
+        with self.condition:
+            items = list(self._items)
+            self._items.clear()
+            return items
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+class RawSubscriber:
+    """Samples of any keys matching ``key_expr``, as :class:`RawSample`: handed to ``callback``
+    (on a Zenoh thread; what it raises is counted and logged once, never passed on) or, without
+    one, kept in a bounded :class:`SampleQueue` (``queue``) for another thread to read."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        callback: Callable[[RawSample], None] | None = None,
+        *,
+        maxlen: int = 1024,
+        condition: threading.Condition | None = None,
+    ) -> None:
+        self.key_expr = key_expr
+        self.queue = SampleQueue(maxlen, condition)
+        self.callback = callback
+        self.callback_errors = 0
+        self.last_error: str | None = None
+        self._log = OnceLog()
+        self._subscriber = session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # On a Zenoh thread: nothing may escape.
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return  # publishers here never delete
+            item = RawSample(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            if self.callback is None:
+                self.queue.push(item)
+            else:
+                self.callback(item)
+        except BaseException as error:
+            try:
+                self.callback_errors += 1
+                self.last_error = f"{type(error).__name__}: {error}"[:300]
+                if self._log.first((type(error), str(error)[:80])):
+                    log(f"subscriber {self.key_expr}: {''.join(traceback.format_exception(error)).rstrip()}")
+            except BaseException:
+                pass
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._subscriber.undeclare()
+
+
+class Subscriber(Generic[M]):
+    """A typed subscriber of one key: raw bytes into a bounded queue (``maxlen``; 1 keeps only
+    the newest), decoded in the reading thread, rejections counted."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        message: type[M],
+        *,
+        maxlen: int = 16,
+        condition: threading.Condition | None = None,
+    ) -> None:
+        self.key = key
+        self.message = message
+        self.rejected = 0
+        self.last_rejection: str | None = None
+        self._raw = RawSubscriber(session, key, maxlen=maxlen, condition=condition)
+        self.queue = self._raw.queue
+
+    @property
+    def received(self) -> int:
+        return self.queue.received
+
+    @property
+    def dropped(self) -> int:
+        return self.queue.dropped
+
+    @property
+    def callback_errors(self) -> int:
+        return self._raw.callback_errors
+
+    def decode(self, payload: bytes) -> M:
+        """The message in ``payload``; MessageError (counted as a rejection) if it is not one."""
+        try:
+            return decode(self.message, payload)
+        except MessageError as error:
+            self.rejected += 1
+            self.last_rejection = str(error)
+            raise
+
+    def receive(self, timeout_s: float | None = None) -> M | None:
+        """The next valid message, waiting up to ``timeout_s``; None on timeout. Invalid ones
+        are counted and skipped."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            item = self.queue.get(remaining)
+            if item is None:
+                return None
+            with contextlib.suppress(MessageError):
+                return self.decode(item.payload)
+
+    def close(self) -> None:
+        self._raw.close()
+
+
+def subscribe_robot(
+    session: zenoh.Session,
+    robot: str,
+    callback: Callable[[RawSample], None] | None = None,
+    *,
+    pattern: str = "**",
+    maxlen: int = 1024,
+) -> RawSubscriber:
+    """Every data sample of ``robot`` (``vbt/<robot>/**``, or ``pattern`` under it) to ``callback``
+    or into a bounded queue (a recorder, the supervisor); close it (or the session) when done."""
+    return RawSubscriber(session, robot_pattern(robot, pattern), callback, maxlen=maxlen)
+
+
+# --- liveliness ------------------------------------------------------------------------------------
+
+
+class AliveWatcher:
+    """The services of a robot whose liveliness token is up, kept current from Zenoh's threads
+    (tokens already up are reported at once). ``condition`` is notified at each change."""
+
+    def __init__(
+        self, session: zenoh.Session, robot: str, condition: threading.Condition | None = None
+    ) -> None:
+        self.condition = condition if condition is not None else threading.Condition()
+        self.changes = 0
+        self.callback_errors = 0
+        self._alive: set[str] = set()
+        self._subscriber = session.liveliness().declare_subscriber(
+            alive_pattern(robot), self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            service = str(sample.key_expr).rsplit("/", 1)[-1]
+            with self.condition:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self._alive.add(service)
+                else:
+                    self._alive.discard(service)
+                self.changes += 1
+                self.condition.notify_all()
+        except BaseException as error:  # on a Zenoh thread: nothing may escape
+            try:
+                self.callback_errors += 1
+                log(f"liveliness watcher: {type(error).__name__}: {error}")
+            except BaseException:
+                pass
+
+    @property
+    def alive(self) -> frozenset[str]:
+        with self.condition:
+            return frozenset(self._alive)
+
+    def wait_for(self, services: Iterable[str], timeout_s: float | None = None) -> bool:
+        """True once every one of ``services`` is alive; False if ``timeout_s`` passes first."""
+        wanted = set(services)
+        with self.condition:
+            return self.condition.wait_for(lambda: wanted <= self._alive, timeout_s)
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._subscriber.undeclare()
+
+
+# --- tools -----------------------------------------------------------------------------------------
+
+
+def alive_services(session: zenoh.Session, robot: str, timeout_s: float = 1.0) -> set[str]:
+    """The services of ``robot`` whose liveliness token is up now."""
+    services = set()
+    for reply in session.liveliness().get(alive_pattern(robot), timeout=timeout_s):
+        if reply.ok is not None:
+            services.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    return services
+
+
+def _first_reply(
+    session: zenoh.Session, key: str, timeout_s: float
+) -> zenoh.Sample | zenoh.ReplyError | None:
+    for reply in session.get(key, timeout=timeout_s):
+        return reply.ok if reply.ok is not None else reply.err
+    return None
+
+
+def query_health(session: zenoh.Session, robot: str, service: str, timeout_s: float = 1.0) -> Health | None:
+    """The service's health; None if nothing answered within ``timeout_s``. MessageError if the
+    answer is not a valid :class:`Health`, BusError if it is an error reply."""
+    reply = _first_reply(session, health_key(robot, service), timeout_s)
+    if reply is None:
+        return None
+    if isinstance(reply, zenoh.ReplyError):
+        raise BusError(f"{service} health: {_error_text(reply.payload.to_bytes())}")
+    return decode(Health, reply.payload.to_bytes())
+
+
+def query_all_health(session: zenoh.Session, robot: str, timeout_s: float = 1.0) -> dict[str, Health]:
+    """The health of every service of ``robot`` that answers within ``timeout_s``, by service
+    (one query on ``vbt/<robot>/*/health``; answers that are not a valid Health are left out)."""
+    answers: dict[str, Health] = {}
+    for reply in session.get(robot_pattern(robot, f"*/{HEALTH}"), timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        with contextlib.suppress(MessageError):
+            answers[str(reply.ok.key_expr).split("/")[2]] = decode(Health, reply.ok.payload.to_bytes())
+    return answers
+
+
+def request(session: zenoh.Session, robot: str, service: str, name: str, timeout_s: float = 2.0) -> dict:
+    """Ask ``service`` for ``name`` (`vbt resume`: ``name = "resume"``); its answer, a dict (one
+    with an ``"error"`` key when the service's handler failed). TimeoutError if nothing answered
+    within ``timeout_s``, BusError for an error reply or an answer that is not a msgpack map."""
+    reply = _first_reply(session, request_key(robot, service, name), timeout_s)
+    if reply is None:
+        raise TimeoutError(f"no answer from {service!r} to {name!r} within {timeout_s:g} s (is it running?)")
+    payload = reply.payload.to_bytes()
+    if isinstance(reply, zenoh.ReplyError):
+        raise BusError(f"{service} {name}: {_error_text(payload)}")
+    try:
+        answer = msgpack.unpackb(payload, raw=False)
+    except Exception as error:  # msgpack raises several unrelated types for bad bytes
+        raise BusError(f"{service} {name}: the answer is not msgpack ({type(error).__name__})") from None
+    if not isinstance(answer, dict):
+        raise BusError(f"{service} {name}: the answer is a {type(answer).__name__}, not a map")
+    return answer
+
+
+def _error_text(payload: bytes) -> str:
+    try:
+        answer = msgpack.unpackb(payload, raw=False)
+        if isinstance(answer, dict) and "error" in answer:
+            return str(answer["error"])
+    except Exception:  # not msgpack: show it as text
+        pass
+    return payload.decode("utf-8", "replace")[:300]
+
+
+def pack_answer(answer: dict) -> bytes:
+    """A request's answer on the wire (msgpack, binary-safe)."""
+    return msgpack.packb(answer, use_bin_type=True)

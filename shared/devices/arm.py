@@ -1,0 +1,43 @@
+"""The arm as the bridge sees it: joint states out, sensor twists in, a stop that always works.
+
+:class:`Arm` is what the bridge drives, whatever is behind it: the simulated Gen3
+(``shared.sim.arm_sim.SimulatedGen3``) or, on a real robot, the Kortex API. Times are seconds on
+the bridge's clock; twists are the sensor camera frame C's, in C [m/s, rad/s] (an implementation
+converts to what its API wants at its own edge).
+"""
+
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+
+
+class ArmError(RuntimeError):
+    """The arm refused a command or lost its connection: the bridge stops it and says so."""
+
+
+class Arm(abc.ABC):
+    """An arm driven by sensor-twist commands (see the module docstring)."""
+
+    name: str = "arm"
+
+    @abc.abstractmethod
+    def connect(self) -> None:
+        """Open the connection (idempotent)."""
+
+    @abc.abstractmethod
+    def disconnect(self) -> None:
+        """Stop the arm and close the connection (idempotent, never raises)."""
+
+    @abc.abstractmethod
+    def read(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Joint positions [rad] and velocities [rad/s] at time t [s]."""
+
+    @abc.abstractmethod
+    def send_twist(self, t: float, twist_C: np.ndarray) -> None:
+        """Hold this sensor twist from time t on (the bridge has clamped it)."""
+
+    @abc.abstractmethod
+    def stop(self, t: float) -> None:
+        """Zero the motion from time t on."""

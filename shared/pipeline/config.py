@@ -1,0 +1,87 @@
+"""Configuration pieces every graph shares: a node's section and the bus connection.
+
+A service's section in the graph file is a :class:`NodeConfig` subclass (its parameters, its rate
+and, optionally, where its input ports read from). :class:`BusConfig` says how a service reaches
+the others over Zenoh: as a client of a router (the default; what compose and `vbt up` use) or as
+a peer.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from shared.pipeline.node import check_source
+
+ROBOT_NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,62}")
+ENDPOINT = re.compile(r"(tcp|udp|tls|quic|unixsock-stream)/.+")
+
+
+class Strict(BaseModel):
+    """A config model: unknown keys are errors (a misspelt key never goes unnoticed)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class NodeConfig(Strict):
+    """What every node's section may hold besides its own parameters."""
+
+    rate_hz: float | None = Field(None, gt=0.0, le=10_000.0)
+    # The process's niceness over Zenoh (0: normal; higher yields the CPU to the others: the
+    # logger and the referee should never delay the control path on a small machine).
+    nice: int = Field(0, ge=0, le=19)
+    # port -> "service/stream": rewires an input (the defaults are the node's own).
+    inputs: dict[str, str] = Field(default_factory=dict)
+
+    @field_validator("inputs")
+    @classmethod
+    def _sources(cls, value: dict[str, str]) -> dict[str, str]:
+        for source in value.values():
+            check_source(source)
+        return value
+
+
+def _endpoints(value: list[str]) -> list[str]:
+    for endpoint in value:
+        if not ENDPOINT.fullmatch(endpoint):
+            raise ValueError(f"a Zenoh endpoint looks like 'tcp/127.0.0.1:7447', got {endpoint!r}")
+    return value
+
+
+class BusConfig(Strict):
+    """How a service joins the bus.
+
+    ``mode = "client"``: connect to the router at ``connect`` (retrying for up to
+    ``connect_timeout_s``, forever if negative), no multicast. ``mode = "peer"``: listen on
+    ``listen`` and connect to ``connect`` directly (several services on one host, no router).
+    ``router_listen`` is what `vbt router` listens on.
+    """
+
+    mode: Literal["client", "peer"] = "client"
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = Field(default_factory=list)
+    router_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect_timeout_s: float = 30.0
+
+    @field_validator("connect", "listen", "router_listen")
+    @classmethod
+    def _check_endpoints(cls, value: list[str]) -> list[str]:
+        return _endpoints(value)
+
+    @field_validator("connect_timeout_s")
+    @classmethod
+    def _timeout(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError("connect_timeout_s must be finite (negative: wait forever)")
+        return value
+
+
+def check_robot_name(name: str) -> str:
+    if not ROBOT_NAME.fullmatch(name):
+        raise ValueError(
+            f"a robot name is lower-case letters, digits, '-', '_' (a key segment), got {name!r}"
+        )
+    return name
