@@ -1,15 +1,23 @@
-"""Speed of VBT-MPC in a closed-loop `s-shape` run, against IPOPT on the same problems.
+"""Speed of VBT-MPC in a closed-loop `s-shape` run through the graph, against IPOPT on the same problems.
 
-Runs trial 1 of the `s-shape` scenario with the default (real-time iteration) MPC and times every
-step. At each step the same estimate is also handed to a twin controller that solves the full
-nonlinear problem with IPOPT (its own warm start, its own previous twist), so both solve the same
-sequence of problems in the same run. Also reports how fast the simulation runs against real
-time: the whole closed loop, and the simulator alone (arm, touch world, simulated measurements),
-which is what a controller under test is run against.
+Runs trial 1 of the `s-shape` scenario at feature level (config/sim-features.toml: bridge,
+features, estimator, controller, referee) as `vbt run` does, in one process on simulated time
+(:class:`services.tools.run.SimTrial`), with the default (real-time iteration) MPC, and times
+every MPC step and every node handler (``on_input``, ``on_timer``). A second run hands each step's
+estimate also to a twin controller that solves the full nonlinear problem with IPOPT (its own warm
+start, its own previous twist), so both solve the same sequence of problems in the same run.
 
-Prints one line of JSON at the end:
+Speed against real time: ``realtime_factor`` is the whole closed loop through the graph
+(simulated seconds per wall second of the run, executor included); ``simulator_realtime_factor``
+counts only the simulator's nodes (bridge: the simulated arm; features: the touch world and the
+simulated measurements), which is what a controller under test is run against.
+``closed_loop_ms_per_step`` is the time each node's handlers take per control period (50 Hz), and
+``executor`` the rest of the wall time (scheduling, delivering messages).
+
+About a minute on one free core (the IPOPT run takes most of it; ``--no-ipopt`` skips it). Prints one
+line of JSON at the end:
 {"mpc_step_ms": {"median", "p99"}, "ipopt_ms": {"median", "p99"}, "speedup_vs_ipopt",
- "realtime_factor", "simulator_realtime_factor", "closed_loop_ms_per_step": {...}}
+ "realtime_factor", "simulator_realtime_factor", "closed_loop_ms_per_step": {...}, ...}
 """
 
 from __future__ import annotations
@@ -18,26 +26,34 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shared.closed_loop import ClosedLoopTrial, TrialSetup
-from shared.controllers import ControlOutput, make_controller
+from services.controller import ControllerNode
+from services.graph import FEATURE_GRAPH, load_graph
+from services.tools.run import SimTrial, trial_graph
+from shared.controllers import Controller, ControlOutput, make_controller
+from shared.controllers.gains import load_tuned_overrides
 from shared.sim.scenarios import load_scenario
 from shared.tactile_model import TactileModel
 
+SIMULATOR_NODES = ("bridge", "features")  # the simulated arm, touch world and measurements
 
-class TimedSections:
-    """Wraps the loop's pieces to split the wall time of a run between them."""
+
+class NodeTimes:
+    """Wall time of each node's handlers, by service (wraps the instance's bound methods, which
+    the executor looks up at each call)."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
 
-    def wrap(self, name: str, fn):
-        def timed(*args, **kwargs):
+    def wrap(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
             start = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
@@ -46,33 +62,52 @@ class TimedSections:
 
         return timed
 
+    def instrument(self, trial: SimTrial) -> None:
+        for name, node in trial.nodes.items():
+            node.on_input = self.wrap(name, node.on_input)  # type: ignore[method-assign]
+            node.on_timer = self.wrap(name, node.on_timer)  # type: ignore[method-assign]
 
-class IpoptTwin:
-    """The loop's controller, plus an IPOPT solve of the same problem at every step."""
 
-    def __init__(self, controller, twin) -> None:
+class TimedController:
+    """The controller node's controller, its step times kept; with a twin, an IPOPT solve of the
+    same problem at every step. Everything else goes to the wrapped controller."""
+
+    def __init__(self, controller: Controller, twin: Controller | None = None) -> None:
         self.controller = controller
         self.twin = twin
-        self.config = controller.config
         self.mpc_ms: list[float] = []
         self.ipopt_ms: list[float] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.controller, name)
 
     def step(self, t: float, x: np.ndarray) -> ControlOutput:
         out = self.controller.step(t, x)
         self.mpc_ms.append(out.solve_time_s * 1e3)
-        start = time.perf_counter()
-        self.twin.step(t, x)
-        self.ipopt_ms.append((time.perf_counter() - start) * 1e3)
+        if self.twin is not None:
+            start = time.perf_counter()
+            self.twin.step(t, x)
+            self.ipopt_ms.append((time.perf_counter() - start) * 1e3)
         return out
 
     def reset(self) -> None:
         self.controller.reset()
-        self.twin.reset()
+        if self.twin is not None:
+            self.twin.reset()
+
+    # note_applied goes to the real controller only: the twin keeps its own previous twist (the
+    # applied one is RTI's, and telling the twin would reset its warm start at every step).
 
 
 def stats(values: list[float]) -> dict[str, float]:
-    a = np.asarray(values[1:])  # the first step after a reset does extra iterations
+    a = np.asarray(values[1:])  # the first step after the start does extra iterations
     return {"median": round(float(np.median(a)), 3), "p99": round(float(np.percentile(a, 99)), 3)}
+
+
+def controller_node(trial: SimTrial) -> ControllerNode:
+    node = trial.nodes["controller"]
+    assert isinstance(node, ControllerNode)
+    return node
 
 
 def main() -> None:
@@ -81,41 +116,60 @@ def main() -> None:
     parser.add_argument("--no-ipopt", action="store_true", help="skip the IPOPT twin (quick run)")
     args = parser.parse_args()
     scenario = load_scenario(args.scenario)
-    model = TactileModel()
-    setup = TrialSetup(scenario, "vbt-mpc", trial=1, seed=0, vmax=scenario.vmax_mps)
+    graph = trial_graph(load_graph(FEATURE_GRAPH), args.scenario, "vbt-mpc", 1, 0, scenario.vmax_mps)
+    control_hz = graph.controller.rate_hz
 
-    # 1. The closed loop alone, its wall time split by section.
-    loop = ClosedLoopTrial(setup, model)
-    sections = TimedSections()
-    loop.controller.step = sections.wrap("controller", loop.controller.step)
-    loop.ekf.predict = sections.wrap("estimator", loop.ekf.predict)
-    loop.ekf.update = sections.wrap("estimator", loop.ekf.update)
-    loop.arm.step = sections.wrap("arm", loop.arm.step)
-    loop.world.sense = sections.wrap("touch", loop.world.sense)
-    loop.sensor.capture = sections.wrap("measurement", loop.sensor.capture)
-    start = time.perf_counter()
-    result = loop.run()
-    wall = time.perf_counter() - start
-    simulated = result.metrics.duration_s
-    steps = len(result.series["t"])
-    simulator = sum(sections.seconds.get(k, 0.0) for k in ("arm", "touch", "measurement"))
-    mpc_steps = [s * 1e3 for s in result.series["solve_time_s"] if s > 0]
-
-    figures = {
-        "mpc_step_ms": stats(mpc_steps),
+    # 1. The closed loop through the graph, each node's handlers timed.
+    trial = SimTrial(graph)
+    node = controller_node(trial)
+    timed = TimedController(node.controller)
+    node.controller = timed  # type: ignore[assignment]
+    times = NodeTimes()
+    times.instrument(trial)
+    try:
+        trial.run()
+    finally:
+        trial.close()
+    result = trial.result()
+    wall = trial.wall_time_s
+    simulated = trial.executor.now_ns / 1e9
+    periods = max(simulated * control_hz, 1.0)
+    simulator = sum(times.seconds.get(k, 0.0) for k in SIMULATOR_NODES)
+    per_step = {k: round(v / periods * 1e3, 3) for k, v in times.seconds.items()}
+    per_step["executor"] = round(max(wall - sum(times.seconds.values()), 0.0) / periods * 1e3, 3)
+    figures: dict[str, Any] = {
+        "mpc_step_ms": stats(timed.mpc_ms),
         "realtime_factor": round(simulated / wall, 2),
-        "simulator_realtime_factor": round(simulated / simulator, 2),
-        "closed_loop_ms_per_step": {k: round(v / steps * 1e3, 3) for k, v in sections.seconds.items()},
-        "trial": {"end": result.end_reason, "simulated_s": round(simulated, 2), "wall_s": round(wall, 2)},
+        "simulator_realtime_factor": round(simulated / max(simulator, 1e-9), 2),
+        "closed_loop_ms_per_step": per_step,
+        "trial": {
+            "end": result.end_reason,
+            "simulated_s": round(simulated, 2),
+            "wall_s": round(wall, 2),
+            "mpc_steps": len(timed.mpc_ms),
+        },
     }
+    print(
+        f"closed loop: {result.end_reason}, {simulated:.1f} s simulated in {wall:.1f} s "
+        f"({figures['realtime_factor']}x real time); MPC step median {figures['mpc_step_ms']['median']} ms",
+        file=sys.stderr,
+    )
 
     # 2. The same run with IPOPT solving each step's problem beside the real-time iterations.
     if not args.no_ipopt:
-        loop = ClosedLoopTrial(setup, model)
-        twin = make_controller("vbt-mpc", model, vmax=scenario.vmax_mps, solver="ipopt")
-        wrapper = IpoptTwin(loop.controller, twin)
-        loop.controller = wrapper
-        loop.run()
+        trial = SimTrial(graph)
+        node = controller_node(trial)
+        c = graph.controller
+        overrides = {**load_tuned_overrides(c.name, c.gains), **c.overrides}
+        overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+        overrides["solver"] = "ipopt"
+        twin = make_controller(c.name, TactileModel(), vmax=graph.vmax_mps(), **overrides)
+        wrapper = TimedController(node.controller, twin)
+        node.controller = wrapper  # type: ignore[assignment]
+        try:
+            trial.run()
+        finally:
+            trial.close()
         figures["mpc_step_ms_with_twin"] = stats(wrapper.mpc_ms)
         figures["ipopt_ms"] = stats(wrapper.ipopt_ms)
         figures["speedup_vs_ipopt"] = round(

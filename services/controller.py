@@ -52,7 +52,8 @@ class SafetySection(Strict):
     max_missing_frames: int = Field(3, ge=1)
     max_measurement_age_s: float = Field(0.35, gt=0.0)
     max_estimate_periods: int = Field(3, ge=1)  # control periods without an estimate
-    resume: Literal["auto", "on_request"] = "auto"
+    # Resuming by itself is for simulation: a graph that does not say so waits for `vbt resume`.
+    resume: Literal["auto", "on_request"] = "on_request"
 
 
 class ControllerNodeConfig(NodeConfig):

@@ -73,8 +73,14 @@ class EstimatorNode(Node):
 
     def on_timer(self, now_ns: int) -> Emits:
         js = self.joint_state
-        if js is None or (now_ns - js.header.stamp_ns) / 1e9 > self.config.max_joint_state_age_s:
-            return []  # without the arm's motion no estimate is honest: the controller will stop
+        # Without the arm's motion no estimate is honest: the controller will stop. A joint state
+        # stamped ahead of this clock by as much is no fresher (the hosts' clocks disagree).
+        if js is None or abs(now_ns - js.header.stamp_ns) / 1e9 > self.config.max_joint_state_age_s:
+            if js is not None and js.header.stamp_ns > now_ns:
+                self.report_error(
+                    "joint states stamped ahead of this clock: are the hosts' clocks synchronised?"
+                )
+            return []
         t = self.seconds(now_ns)
         nu = self.kinematics.sensor_twist(js.q, js.q_dot)
         if self.ekf.initialized:

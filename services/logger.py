@@ -2,10 +2,10 @@
 
 Each message is written as it travelled (msgpack bytes), on the channel of its key
 (``vbt/<robot>/<service>/<stream>``), with the JSON Schema of its message model; ``log_time`` is
-when the logger received it, ``publish_time`` its capture stamp, ``sequence`` its header's. The
-file's metadata hold the graph, the scenario, the package version and the git commit. A logger
-that starts again (a restart) opens a new file rather than overwrite the last one:
-``DIR/<robot>-<n>.mcap``.
+when the logger received it, ``publish_time`` its capture stamp, ``sequence`` its header's (modulo
+2**32, MCAP's width). The file's metadata hold the graph, the scenario, the package version and the
+git commit. A logger that starts again (a restart) opens a new file rather than overwrite the last
+one: ``DIR/<robot>-<n>.mcap``.
 
 Inputs: every stream (the executor hands the logger everything it sees on the bus).
 """
@@ -29,6 +29,7 @@ if TYPE_CHECKING:
     from services.graph import GraphConfig
 
 MESSAGE_ENCODING = "msgpack"
+MAX_U32, MAX_U64 = 2**32 - 1, 2**64 - 1  # MCAP's sequence and times
 
 
 class LoggerConfig(NodeConfig):
@@ -64,10 +65,15 @@ class LoggerNode(Node):
         out = Path(self.config.out_dir)
         out.mkdir(parents=True, exist_ok=True)
         n = 0
-        while (out / f"{self.robot}-{n}.mcap").exists():
-            n += 1
-        self.path = out / f"{self.robot}-{n}.mcap"
-        self._file = self.path.open("wb")
+        while True:
+            path = out / f"{self.robot}-{n}.mcap"
+            try:
+                # Exclusive creation: a logger starting beside another never truncates its file.
+                self._file = path.open("xb")
+                break
+            except FileExistsError:
+                n += 1
+        self.path = path
         self._writer = Writer(
             self._file, chunk_size=self.config.chunk_size_bytes, compression=CompressionType.LZ4
         )
@@ -90,8 +96,14 @@ class LoggerNode(Node):
                 message_encoding=MESSAGE_ENCODING,
                 schema_id=self._schema(self.stream_types.get(stream)),
             )
+        # The header is read unvalidated, and MCAP's fields are uint32 and uint64: a number the
+        # writer cannot pack raises halfway through the record and corrupts the chunk. So the
+        # sequence wraps, as a 32-bit counter does, and a time out of range is the arrival time.
+        log_time_ns = min(max(log_time_ns, 0), MAX_U64)
+        if not 0 <= publish_time_ns <= MAX_U64:
+            publish_time_ns = log_time_ns
         writer.add_message(
-            channel, log_time=log_time_ns, data=payload, publish_time=publish_time_ns, sequence=seq
+            channel, log_time=log_time_ns, data=payload, publish_time=publish_time_ns, sequence=seq & MAX_U32
         )
         self.messages += 1
         self.bytes += len(payload)

@@ -29,7 +29,7 @@ from shared.messages import Header, JointState, ServiceState, TactileFrame
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output, StreamKind
 
-if TYPE_CHECKING:  # the robot's sensor service never loads the simulator
+if TYPE_CHECKING:  # this module imports the simulator only when a simulated camera is asked for
     from services.graph import GraphConfig
     from shared.sim.scenarios import Scenario
 
@@ -129,7 +129,7 @@ def build_sensor(config: SensorConfig, scenario: Scenario | None, seed: int, tri
         from shared.sim.camera import SimulatedGelSight  # the simulator only where it is asked for
 
         # Its own stream of random numbers, apart from the other simulated devices'.
-        rng = np.random.default_rng([seed, trial, 2])
+        rng = np.random.default_rng([seed, trial, 3])  # 1: features, 2: the executor's links
         camera = SimulatedGelSight.for_object(scenario.build_object(), rng)
     elif kind == "folder":
         camera = FolderCamera(where, loop=config.loop)

@@ -133,8 +133,9 @@ class Child:
         if p is None:
             if self.restart_at is not None and now >= self.restart_at and not stopping:
                 self.restarts += 1
-                _log(f"restarting {self.name} (restart {self.restarts})")
                 self.start()
+                # The same words as a first start, so that every pid it ever started is in the log.
+                _log(f"started {self.name} (pid {self.pid}; restart {self.restarts})")
             return
         code = p.poll()
         if code is None:
@@ -274,6 +275,10 @@ WATCHED: dict[tuple[str, str], type[Message]] = {
 }
 
 
+class _RouterDownError(Exception):
+    """The router did not start listening (or a signal came while it was starting)."""
+
+
 class Supervisor:
     """Runs the graph's services as children and watches them (see the module docstring)."""
 
@@ -304,10 +309,11 @@ class Supervisor:
                 else:
                     self._start(ROUTER, config, env)
                     if not self._wait_for_router(10.0):
-                        _log("the router did not come up: stopping")
-                        return 1
+                        # Not a return: the finally below stops the router, and the summary is still written.
+                        raise _RouterDownError
+            # wake: _on_signal notifies it, so a signal ends the wait for the bus at once.
             with open_session(
-                self.graph.bus, "tool", cancelled=lambda: self.stop_signal is not None
+                self.graph.bus, "tool", wake=self._wake, cancelled=lambda: self.stop_signal is not None
             ) as session:
                 # Only the streams it reads (not the frames: 8 MB/s it has no use for).
                 subscribers = [
@@ -330,6 +336,10 @@ class Supervisor:
                     queryable.undeclare()
                     for subscriber in subscribers:
                         subscriber.close()
+        except _RouterDownError:
+            if self.stop_signal is None:  # a signal during the wait is a stop, not a router failure
+                _log("the router did not come up: stopping")
+            code = 1
         except OpenCancelledError:
             code = 130
         except BusError as error:
@@ -347,7 +357,9 @@ class Supervisor:
     def _on_signal(self, signum: int, frame: Any) -> None:
         if self.stop_signal is None:
             self.stop_signal = signal.Signals(signum).name
-            _log(f"{self.stop_signal}: stopping the services")
+            # A print the signal interrupted (a full pipe) makes this one a reentrant call: no matter.
+            with contextlib.suppress(RuntimeError):
+                _log(f"{self.stop_signal}: stopping the services")
             with self._wake:
                 self._wake.notify_all()
 
@@ -396,7 +408,9 @@ class Supervisor:
         return 130
 
     def _poll_health(self, session: Any) -> set[str]:
-        """Every service's health now: its main stream's measured rate goes into the summary."""
+        """Every service's health now: its main stream's measured rate goes into the summary. The
+        services that are up: answering, and past ``starting`` (a service loading its network
+        already answers health, as starting)."""
         try:
             answers = query_all_health(session, self.graph.robot, 1.0)
         except Exception as error:  # the bus is going away: keep what was measured
@@ -408,7 +422,7 @@ class Supervisor:
             stream = MAIN_STREAM.get(name)
             if running and stream is not None and stream in health.rates_hz and name in self.rates:
                 self.rates[name].append(health.rates_hz[stream])
-        return set(answers)
+        return {name for name, health in answers.items() if health.state != ServiceState.STARTING}
 
     def _ask_for_report(self, session: Any) -> None:
         """Interrupted: the referee's metrics of the run so far."""
@@ -557,7 +571,11 @@ def cmd_up(args: argparse.Namespace) -> int:
             raise ValueError(f"--vmax must be a positive speed [m/s], got {args.vmax}")
         if args.trial is not None and args.trial < 1:
             raise ValueError(f"--trial must be at least 1, got {args.trial}")
-        graph = graph.with_changes(scenario=args.scenario, controller=args.controller, vmax_mps=args.vmax)
+        scenario_arg = args.scenario
+        if scenario_arg is not None and Path(scenario_arg).suffix.lower() in (".toml", ".csv"):
+            # The services read DIR/graph.json, whose relative paths are relative to DIR, not to here.
+            scenario_arg = str(Path(scenario_arg).expanduser().resolve())
+        graph = graph.with_changes(scenario=scenario_arg, controller=args.controller, vmax_mps=args.vmax)
         graph = graph.with_changes(trial=args.trial, seed=args.seed) if args.trial or args.seed else graph
         scenario = graph.scenario()
         name = "pipeline" if scenario is None else scenario.name

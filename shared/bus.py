@@ -350,7 +350,8 @@ class Publisher(Generic[M]):
     @property
     def matched(self) -> bool:
         """Whether some subscriber matches the key now (a tool may wait for one before putting)."""
-        return self._publisher.matching_status
+        # The status object itself is always truthy: its ``matching`` flag is the answer.
+        return bool(self._publisher.matching_status.matching)
 
     def put(self, message: M) -> None:
         """Number and publish ``message`` (TypeError if it is not of the stream's type)."""

@@ -56,7 +56,7 @@ class SafetyConfig:
     max_missing_frames: int = 3  # consecutive frames without a contour
     max_measurement_age_s: float = 0.35  # about 5 frames at 15 Hz, latency included
     max_estimate_age_s: float = 0.06  # 3 control periods at 50 Hz
-    resume: Literal["auto", "on_request"] = "auto"
+    resume: Literal["auto", "on_request"] = "on_request"  # a simulation graph says "auto"
 
     def __post_init__(self) -> None:
         lo, hi = self.contact_band
@@ -91,12 +91,11 @@ def assess(
     Before the first contact the answer is WAIT (hold still); once the arm has moved, anything
     that is not OK is a stop.
     """
-    if estimate is None:
+    # Before the arm first moved, no estimate or no contact yet is waiting, not a fault.
+    if estimate is None or t - estimate.received_t > config.max_estimate_age_s + 1e-9:
         return StopReason.NO_ESTIMATE if has_run else Verdict.WAIT
-    if t - estimate.received_t > config.max_estimate_age_s + 1e-9:
-        return StopReason.NO_ESTIMATE
     if estimate.missing_frames >= config.max_missing_frames:
-        return StopReason.NO_CONTACT
+        return StopReason.NO_CONTACT if has_run else Verdict.WAIT
     if not estimate.initialized or estimate.last_contact_t is None:
         return StopReason.NO_CONTACT if has_run else Verdict.WAIT
     x = estimate.x

@@ -5,7 +5,7 @@ the two maps defined here: the projection ``P`` of a camera-frame point to a tac
 ``s = (u, v, Z)`` and the contour operator ``E(s1, s2) -> xi = (r, beta, alpha, delta)``. Every
 Jacobian is derived from them symbolically.
 
-Frames and units (see DESIGN.md section 2): the sensor camera frame C has z along the optical
+Frames and units (see docs/design.md, "Frames and units"): the sensor camera frame C has z along the optical
 axis toward the gel, x along the direction of travel and y = z cross x, so y grows with the image
 row v. u, v are pixels; Z, r, delta are metres; beta, alpha are radians. The twist
 ``nu = (v_x, v_y, v_z, w_x, w_y, w_z)`` is the sensor camera's, expressed in C (m/s, rad/s).
@@ -155,7 +155,7 @@ class TactileModel:
         self.measurement_fn = ca.Function("measurement", [x], [x[0:6]], ["x"], ["y"])
 
     def _contour_operator(self, s1: ca.SX, s2: ca.SX) -> ca.SX:
-        """E(s1, s2): the contour line's (r, beta, alpha, delta), see DESIGN.md section 2."""
+        """E(s1, s2): the contour line's (r, beta, alpha, delta), see docs/design.md, "The tactile model"."""
         # Order the points so that the first has the smaller u (behind), the second the larger.
         swap = s1[0] > s2[0]
         X1 = self.back_project_fn(ca.if_else(swap, s2, s1))

@@ -810,7 +810,8 @@ def test_signals_end_services_and_router_promptly(robot: str) -> None:
 def test_router_reads_the_bus_table_of_a_graph(tmp_path: Path) -> None:
     graph = tmp_path / "graph.toml"
     graph.write_text(
-        'robot = "sim"\nnodes = ["logger"]\n\n[bus]\nmode = "client"\nrouter_listen = ["tcp/127.0.0.1:7999"]\n\n'
+        'robot = "sim"\nnodes = ["logger"]\n\n[bus]\nmode = "client"\n'
+        'router_listen = ["tcp/127.0.0.1:7999"]\n\n'
         "[controller]\nrate_hz = 50.0\n"
     )
     bus = router.load_bus(graph)

@@ -15,7 +15,7 @@ from shared.safety import (
 from shared.tactile_model import TactileModel
 
 MODEL = TactileModel()
-CONFIG = SafetyConfig()
+CONFIG = SafetyConfig(resume="auto")
 
 
 def state(delta: float = 0.020) -> np.ndarray:
@@ -100,3 +100,12 @@ def test_a_stop_while_stopped_reports_what_blocks_now() -> None:
 def test_bad_config_is_an_error(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         SafetyConfig(**kwargs)
+
+
+def test_before_the_first_motion_no_contact_is_waiting_and_the_default_resume_is_on_request() -> None:
+    # A sensor that starts off the contour, or whose estimator is slow to start, waits.
+    assert assess(CONFIG, 1.0, view(missing=5), has_run=False) is Verdict.WAIT
+    assert assess(CONFIG, 1.2, view(t=1.0), has_run=False) is Verdict.WAIT
+    # But a start pressed out of the band is a stop even before moving.
+    assert assess(CONFIG, 1.0, view(delta=0.017), has_run=False) is StopReason.OUT_OF_BAND
+    assert SafetyConfig().resume == "on_request"  # a robot resumes by itself only if told to

@@ -95,7 +95,7 @@ def test_contour_interaction_matrix_against_finite_differences() -> None:
 
 
 def test_signs_near_the_desired_state() -> None:
-    """DESIGN.md section 2: dr/dt = -v_y + Z w_x, dbeta/dt = -w_z, dalpha/dt = w_y, ddelta/dt = -v_z."""
+    """docs/design.md, "Signs": dr/dt = -v_y + Z w_x, dbeta/dt = -w_z, dalpha/dt = w_y, ddelta/dt = -v_z."""
     Z = 0.02
     J = MODEL.contour_interaction_matrix(*MODEL.points_on_columns(np.array([0.0, 0.0, 0.0, Z])))
     expected = np.zeros((4, 6))

@@ -148,3 +148,13 @@ def test_tune_rejects_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixtur
         tune_tool.tune("nope", 1, 0, out_dir=tmp_path)
     with pytest.raises(ValueError, match="no such"):
         tune_tool.tune("ibvs", 1, 0, out_dir=tmp_path, trials=[(str(tmp_path / "none.toml"), (1,))])
+
+
+def test_a_gains_file_of_another_controller_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "gains.toml"
+    path.write_text('controller = "ibvs"\n[overrides]\ngain = 3.0\n')
+    assert gains_files.load_tuned_overrides("ibvs", path) == {"gain": 3.0}
+    with pytest.raises(ValueError, match="not of 'vbt-mpc'"):
+        gains_files.load_tuned_overrides("vbt-mpc", path)
+    with pytest.raises(ValueError, match="no such gains file"):
+        gains_files.load_tuned_overrides("ibvs", tmp_path / "missing.toml")

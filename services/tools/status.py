@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 import sys
 from typing import Any
 
@@ -34,6 +35,34 @@ def _tool_graph(path: str | None) -> GraphConfig:
     return GraphConfig.model_validate(data)
 
 
+class NotUpError(BusError):
+    """No router listens where the graph connects: the pipeline is not up."""
+
+
+def _refuses(endpoint: str) -> bool:
+    """Whether a ``tcp/HOST:PORT`` endpoint refuses connections (nothing listens there: a sure
+    answer, at once; a timeout or any other error is no answer)."""
+    if not endpoint.startswith("tcp/"):
+        return False
+    host, _, port = endpoint[4:].rpartition(":")
+    host = host.strip("[]") or "127.0.0.1"
+    try:
+        with socket.create_connection((host, int(port)), timeout=0.5):
+            return False
+    except ConnectionRefusedError:
+        return True
+    except (OSError, ValueError):
+        return False
+
+
+def check_router(graph: GraphConfig) -> None:
+    """NotUpError when every router the graph connects to refuses: without this a tool waits
+    out the whole connect timeout to learn the same thing."""
+    bus = graph.bus
+    if bus.mode == "client" and bus.connect and all(_refuses(e) for e in bus.connect):
+        raise NotUpError(f"the pipeline is not up: no router listens on {', '.join(bus.connect)}")
+
+
 def _health_json(health: Health | None) -> dict[str, Any] | None:
     if health is None:
         return None
@@ -42,6 +71,7 @@ def _health_json(health: Health | None) -> dict[str, Any] | None:
 
 def collect_status(graph: GraphConfig, timeout_s: float = 1.0) -> dict[str, Any]:
     """What `vbt status --json` prints (BusError when the bus cannot be joined)."""
+    check_router(graph)
     with open_session(graph.bus, "tool") as session:
         alive = alive_services(session, graph.robot, timeout_s)
         health = query_all_health(session, graph.robot, timeout_s)
@@ -87,6 +117,9 @@ def cmd_status(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f"vbt status: {error}", file=sys.stderr)
         return 2
+    except NotUpError as error:
+        print(f"vbt status: {error} (`vbt up` starts it)", file=sys.stderr)
+        return 1
     except BusError as error:
         print(f"vbt status: {error} (is the pipeline up? `vbt up` starts it)", file=sys.stderr)
         return 1
@@ -101,6 +134,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 def cmd_resume(args: argparse.Namespace) -> int:
     try:
         graph = _tool_graph(args.config)
+        check_router(graph)
         with open_session(graph.bus, "tool") as session:
             answer = request(session, graph.robot, "controller", "resume", args.timeout)
     except ValueError as error:

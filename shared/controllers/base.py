@@ -70,7 +70,7 @@ def _floats(name: str, values: object, n: int, positive: bool = False) -> tuple[
 class TwistBounds:
     """Box bounds on the sensor camera twist in C [m/s, rad/s]; the authors' values by default.
 
-    Roll (w_x) is held at zero: it is nearly invisible in the features (DESIGN.md section 2).
+    Roll (w_x) is held at zero: it is nearly invisible in the features (docs/design.md, "Roll").
     """
 
     lower: tuple[float, ...] = (-1.0, -0.1, -0.01, 0.0, -0.1, -1.0)

@@ -13,7 +13,7 @@ Signs, each from J_E near the desired state (dr/dt = -v_y + Z w_x, dbeta/dt = -w
 dalpha/dt = +w_y, ddelta/dt = -v_z):
 - r, beta: the range terms give dr/dt = k_r r_e and dbeta/dt = k_beta beta_e (with x_e = x_d - x),
   so each error decays at its gain, whatever the sign of J's entries; this is the paper's form.
-- delta (SIGN FIX, DESIGN.md): ddelta/dt = -v_z, so v_zd = k_delta (delta - delta_d) gives
+- delta (SIGN FIX, docs/design.md, "Signs"): ddelta/dt = -v_z, so v_zd = k_delta (delta - delta_d) gives
   ddelta/dt = -k_delta (delta - delta_d). The paper's v_zd = delta_d - delta is written for an
   indentation; with delta a depth it retreats and loses contact.
 - alpha: dalpha/dt = +w_y, so w_yd = k_alpha (alpha_d - alpha) gives

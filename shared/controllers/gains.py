@@ -33,6 +33,9 @@ def load_tuned_overrides(controller: str, path: str | Path | None = None) -> dic
         raise ValueError(f"{file}: cannot read: {error}") from error
     except tomllib.TOMLDecodeError as error:
         raise ValueError(f"{file}: not valid TOML: {error}") from error
+    named = data.get("controller")
+    if named is not None and named != controller:
+        raise ValueError(f"{file}: holds the gains of {named!r}, not of {controller!r}")
     overrides = data.get("overrides")
     if not isinstance(overrides, dict):
         raise ValueError(f"{file}: needs an [overrides] table")

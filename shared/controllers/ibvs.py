@@ -10,7 +10,7 @@ Units: J_E^# is a weighted pseudo-inverse (``weighted_pseudo_inverse``): twist c
 normalised by ``twist_scales`` and features by ``FEATURE_SCALES`` before the pseudo-inverse, so
 that m/s and rad/s are traded at a stated rate (by default a rotation of 1 rad/s counts like
 2 cm/s, the sensor's working distance times the rate). The w_x column has scale 0: roll is dropped
-from the pseudo-inverse, as it is nearly invisible in the features and bounded to 0 (DESIGN.md).
+from the pseudo-inverse, as it is nearly invisible in the features and bounded to 0 (docs/design.md, "Roll").
 The result is clamped to the twist bounds, nothing else: no tuning toward an outcome.
 """
 

@@ -11,7 +11,7 @@ with u_d = (v_xd, 0, 0, 0, 0, 0) and v_xd from eq. 10 at the current estimate. T
 are hard; the contact band on delta, the points' image rows v (field of view, with a margin) and
 the points' depths Z are soft (a slack per group and stage, L1 + L2 penalties), so the problem
 stays feasible from any state. v and Z are bounded, not u: the points sit on fixed image columns
-(DESIGN.md section 2), so their u never moves.
+(docs/design.md, "Correspondence"), so their u never moves.
 
 Curves: an absolute weight on w_z pulls the yaw rate to zero and leaves a steady beta error on a
 curve. By default w_z has no weight on (u - u_d) but one on its change, Rd (w_z,k - w_z,k-1): a

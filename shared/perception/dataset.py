@@ -5,7 +5,7 @@
 derives the labels. Both take a ``numpy.random.Generator``; the dataset tools seed one per
 sample as ``default_rng([seed, index])``, so that every sample is reproducible on its own.
 
-Scene (all in the sensor camera frame C, see DESIGN.md section 2). Every shape is drawn in the
+Scene (all in the sensor camera frame C, see docs/design.md, "Frames and units"). Every shape is drawn in the
 image plane first, in pixels at the gel's rest scale (0.0634 mm/px, sizes below in mm at that
 scale), and lifted onto the object's (tilted) plane: a crest point at pixel (u, v) has depth
 ``Z = Z_c / (1 - tan(pitch) (u - cx) / f - tan(roll) (v - cy) / f)``, so straight image segments

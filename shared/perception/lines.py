@@ -4,7 +4,7 @@ Every extractor (NNaLF and the classical EaLF, EaEF, CaEF of section IV.C) ends 
 :class:`ContourLine`: a straight line in the tactile image with a midpoint, an orientation and an
 extent. :func:`line_to_features` turns it into the state's tactile points and contour features
 (section III.A): s1, s2 are the line's intersections with the image columns of
-``SensorIntrinsics.columns`` (the column-sliding correspondence of DESIGN.md section 2), their Z
+``SensorIntrinsics.columns`` (the column-sliding correspondence of docs/design.md, "Correspondence"), their Z
 is read from the depth map, and xi = E(s1, s2).
 
 Image coordinates are pixels, x = u to the right and y = v down; angles are measured from +x

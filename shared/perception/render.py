@@ -1,4 +1,4 @@
-"""A GelSight Mini-like tactile image renderer (DESIGN.md section 3, "Touch").
+"""A GelSight Mini-like tactile image renderer (docs/design.md, "The simulator").
 
 Three stages, each a plain function of numbers:
 

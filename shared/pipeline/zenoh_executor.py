@@ -608,4 +608,7 @@ class _Executor:
         details["executor.callback_errors"] = sum(p.subscriber.callback_errors for p in self._ports)
         for port in self._ports:
             details[f"executor.dropped.{port.name}"] = port.subscriber.dropped
+        if self._recording is not None:
+            # A recorder that falls behind loses the oldest samples: its health must say so.
+            details["executor.dropped.recording"] = self._recording.queue.dropped
         return details

@@ -2,7 +2,7 @@
 
 A scenario is a TOML file in ``config/scenarios/`` (see the README there), validated by the
 pydantic models below. ``load_scenario`` also accepts a path to a TOML file or to a contour CSV
-(``x,y[,z]`` rows in metres). This module is the only file I/O in ``shared/``.
+(``x,y[,z]`` rows in metres).
 
 Objects are built in their own frame (the contour starts at the origin heading +x, see
 ``shared.sim.touch_world``) and placed in the base frame B by ``origin_m`` and ``yaw_rad``.
