@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import Field, PrivateAttr, field_validator, model_validator
+from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from services.bridge import BridgeConfig
 from services.controller import ControllerNodeConfig
@@ -201,7 +201,13 @@ class GraphConfig(Strict):
             data["logger"]["out_dir"] = out_dir
         if nodes is not None:
             data["nodes"] = list(nodes)
-        return GraphConfig.model_validate(data)
+        try:
+            return GraphConfig.model_validate(data)
+        except ValidationError as error:  # what the command line asked for, in its own words
+            problems = "; ".join(
+                f"{'.'.join(str(p) for p in e['loc']) or 'graph'}: {e['msg']}" for e in error.errors()[:3]
+            )
+            raise ValueError(problems) from None
 
     def to_json(self) -> str:
         return json.dumps(self.model_dump(mode="json"), indent=2)

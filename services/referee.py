@@ -48,7 +48,8 @@ COMPLETED, CONTACT_LOST, TIME_LIMIT = "completed", "contact lost", "time limit"
 class RefereeConfig(NodeConfig):
     rate_hz: float = Field(50.0, gt=0.0)
     contact_loss_s: float = Field(0.2, gt=0.0)  # off the contour this long: contact lost
-    max_stop_s: float = Field(5.0, gt=0.0)  # stopped this long without resuming: the run is over
+    # Stopped this long without resuming: the run is over (longer than a segmenter's restart).
+    max_stop_s: float = Field(10.0, gt=0.0)
 
 
 class RefereeNode(Node):

@@ -20,7 +20,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from shared.bus import BusError, describe_session, log, open_session
+from shared.bus import BusError, describe_session, exit_watchdog, log, open_session
 from shared.pipeline.config import BusConfig
 
 
@@ -46,6 +46,7 @@ def main(bus: BusConfig, listen: list[str] | None = None) -> None:
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         log(f"{signal.Signals(signum).name}: stopping")
+        exit_watchdog()  # closing must not hang the exit
         stop.set()  # the main thread waits on this, interruptibly
 
     previous: dict[int, Any] = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -60,6 +61,10 @@ def main(bus: BusConfig, listen: list[str] | None = None) -> None:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
+    if args.parent_pid is not None:
+        from services.service import exit_with_parent
+
+        exit_with_parent(args.parent_pid)
     try:
         bus = load_bus(Path(args.config)) if args.config else BusConfig()
         bus = with_listen(bus, args.listen)
@@ -81,6 +86,12 @@ def add_commands(subparsers: Any) -> None:
     """Register `vbt router`."""
     parser = subparsers.add_parser("router", help="run the Zenoh router the services connect to")
     parser.add_argument("--config", default=None, help="a graph file (its [bus] table is read)")
+    parser.add_argument(
+        "--parent-pid",
+        type=int,
+        default=None,
+        help="stop when this process, the parent, dies (vbt up passes it)",
+    )
     parser.add_argument(
         "--listen",
         nargs="+",

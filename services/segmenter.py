@@ -114,6 +114,20 @@ class SegmenterNode(Node):
         self.last_failed = False
         self.processing_time_s: float | None = None
 
+    def on_start(self, now_ns: int) -> Emits:
+        # A few runs of the whole path on a flat frame before the service says it is ready: the
+        # first inferences of a traced network are slow (seen: 0.6 s for the second one), and a
+        # slow first frame after a restart would look like a stalled segmenter.
+        k = self.model.intrinsics
+        flat_rgb = np.full((k.height, k.width, 3), 128, np.uint8)
+        flat_depth = np.full((k.height, k.width), k.z_rest, np.float32)
+        try:
+            for _ in range(3):
+                self._features(flat_rgb, flat_depth)
+        except Exception as error:  # a broken extractor fails on real frames too, and says so there
+            self.report_error(f"warm-up: {self.config.method} failed: {type(error).__name__}: {error}")
+        return []
+
     def on_input(self, port: str, message: Any, now_ns: int) -> Emits:
         frame: TactileFrame = message
         self.frames += 1

@@ -10,15 +10,32 @@ that cannot be joined exits 1.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import importlib
 import os
+import signal
 import sys
 
 from services.graph import SERVICES, load_graph
 from shared.bus import BusError
 
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def exit_with_parent(parent_pid: int) -> None:
+    """Stop (SIGTERM) when process ``parent_pid``, which started this one, dies: the kernel's
+    parent-death signal on Linux, so that a supervisor killed outright leaves no service running.
+    If that parent is already gone (it died while this process was still importing), stop now."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)  # if refused: the check below
+    if os.getppid() != parent_pid:
+        os.kill(os.getpid(), signal.SIGTERM)
+
 
 def cmd_service(args: argparse.Namespace) -> int:
+    if args.parent_pid is not None:
+        exit_with_parent(args.parent_pid)
     try:
         graph = load_graph(args.config)
         if args.name not in graph.nodes:
@@ -41,4 +58,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     service = sub.add_parser("service", help="run one service of the graph (what `vbt up` starts for each)")
     service.add_argument("name", choices=SERVICES, help="the service")
     service.add_argument("--config", default=None, help="the graph (default config/sim.toml)")
+    service.add_argument(
+        "--parent-pid",
+        type=int,
+        default=None,
+        help="stop when this process, the parent, dies (vbt up passes it)",
+    )
     service.set_defaults(func=cmd_service)

@@ -66,6 +66,7 @@ BACKOFF_MAX_S = 8.0
 HEALTHY_AFTER_S = 30.0  # a child up this long has its back-off reset
 STOP_WAIT_S = 3.0  # SIGTERM, then this long, then SIGKILL
 ROUTER = "router"
+CONFIG_ERROR = 2  # the exit code of a service whose graph section cannot be built
 SUPERVISOR = "supervisor"  # its health queryable (restarts, pids) for `vbt status`
 # Each service's main stream: its rate is the service's rate in the summary.
 MAIN_STREAM = {
@@ -100,6 +101,7 @@ class Child:
     restart_at: float | None = None
     backoff_s: float = BACKOFF_START_S
     exits: list[int] = field(default_factory=list)
+    failed: bool = False  # it cannot run as configured: not restarted
     _reader: threading.Thread | None = None
 
     def start(self) -> None:
@@ -146,6 +148,11 @@ class Child:
         self.process = None
         if stopping:
             return
+        if code == CONFIG_ERROR:
+            # `vbt service` exits 2 for a graph it cannot build: starting it again cannot help.
+            _log(f"{self.name} exited with code {code}: its configuration is invalid (see its log)")
+            self.failed = True
+            return
         how = f"signal {-code}" if code < 0 else f"code {code}"
         _log(f"{self.name} exited ({how}); restarting in {self.backoff_s:.1f} s")
         self.restart_at = now + self.backoff_s
@@ -191,9 +198,18 @@ def _prefix_lines(name: str, stream: IO[bytes]) -> None:
 
 
 def service_argv(name: str, config: Path) -> list[str]:
-    if name == ROUTER:
-        return [sys.executable, "-m", "services.cli", "router", "--config", str(config)]
-    return [sys.executable, "-m", "services.cli", "service", name, "--config", str(config)]
+    # --parent-pid: a supervisor killed outright (SIGKILL) leaves no service behind.
+    command = ["router"] if name == ROUTER else ["service", name]
+    return [
+        sys.executable,
+        "-m",
+        "services.cli",
+        *command,
+        "--config",
+        str(config),
+        "--parent-pid",
+        str(os.getpid()),
+    ]
 
 
 def _endpoint_accepts(endpoint: str, timeout_s: float = 0.2) -> bool:
@@ -387,6 +403,10 @@ class Supervisor:
             now = time.monotonic()
             for child in self.children.values():
                 child.check(now, stopping=False)
+            failed = [c.name for c in self.children.values() if c.failed]
+            if failed:
+                _log(f"stopping: {', '.join(failed)} cannot run with this graph")
+                return CONFIG_ERROR
             with self.watch.lock:
                 report = self.watch.report
                 status = self.watch.status
@@ -539,11 +559,11 @@ def parse_only(text: str | None, graph: GraphConfig) -> list[str]:
         return [ROUTER, *graph.nodes]
     names = [n.strip() for n in text.split(",") if n.strip()]
     unknown = [n for n in names if n != ROUTER and n not in graph.nodes]
-    if unknown or not names:
-        raise ValueError(
-            f"--only: {unknown or 'nothing'} not in this graph; "
-            f"its services: {', '.join(graph.nodes)} (and router)"
-        )
+    services = f"{', '.join(graph.nodes)} (and router)"
+    if not names:
+        raise ValueError(f"--only: name at least one of the graph's services: {services}")
+    if unknown:
+        raise ValueError(f"--only: {', '.join(unknown)} not in this graph; its services: {services}")
     return names
 
 

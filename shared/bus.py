@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import sys
 import threading
 import time
@@ -318,6 +319,27 @@ def log(text: str) -> None:
         print(text, file=sys.stderr, flush=True)
     except Exception:  # a closed stderr, or a print a signal handler interrupted: never fatal
         pass
+
+
+_watchdog_started = False
+EXIT_DEADLINE_S = 3.0
+
+
+def exit_watchdog(seconds: float = EXIT_DEADLINE_S) -> None:
+    """Make sure a stopping process is gone within ``seconds``: a daemon thread ends it with
+    os._exit(0) if closing the session hangs (seen when a router and all its clients get SIGTERM
+    at the same instant, as when their supervisor is killed). Started once; call it on a stop."""
+    global _watchdog_started
+    if _watchdog_started:
+        return
+    _watchdog_started = True
+
+    def watch() -> None:
+        time.sleep(seconds)
+        log(f"still closing after {seconds:g} s: exiting now")
+        os._exit(0)
+
+    threading.Thread(target=watch, name="exit-watchdog", daemon=True).start()
 
 
 # --- publishing ------------------------------------------------------------------------------------

@@ -538,10 +538,50 @@ def test_a_relative_scenario_path_reaches_the_services(tmp_path: Path) -> None:
     assert_nothing_left(up, setup.port)
 
 
+def test_a_killed_supervisor_leaves_no_service_behind(tmp_path: Path) -> None:
+    # SIGKILL gives the supervisor no chance to clean up: the services' parent-death signal
+    # (vbt service --parent-pid) must stop them by themselves.
+    setup = make_setup(tmp_path)
+    up = Up(setup.up_args(), setup.written)
+    try:
+        up.wait_for("[supervisor] started logger (pid", timeout_s=30.0)
+        up.wait_for("[logger] ready", timeout_s=60.0)
+        up.process.kill()
+        up.finish(timeout_s=10.0)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and any(running_of_ours(p, up.marker) for p in up.all_pids()):
+            time.sleep(0.1)
+        left = sorted(p for p in up.all_pids() if running_of_ours(p, up.marker))
+        names = {pid: name for name, pids in up.started().items() for pid in pids}
+    finally:
+        up.cleanup()
+    assert not left, f"still running after the supervisor was killed: {[names[p] for p in left]}"
+
+
+def test_a_service_that_cannot_be_built_is_not_restarted(tmp_path: Path) -> None:
+    setup = make_setup(tmp_path)
+    data = json.loads(setup.graph.read_text())
+    data["sensor"]["source"] = f"folder:{tmp_path / 'no-such-folder'}"
+    setup.graph.write_text(json.dumps(data))
+    up = Up([*setup.up_args(), "--only", "router,sensor"], setup.written)
+    try:
+        code = up.finish(timeout_s=60.0)
+    finally:
+        up.cleanup()
+    assert code == 2, up.tail()
+    assert any("sensor exited with code 2: its configuration is invalid" in line for line in up.lines), (
+        up.tail()
+    )
+    assert len(up.started().get("sensor", [])) == 1  # started once, never again
+    assert "no-such-folder" in up.tail(200)  # the service said why
+    assert_nothing_left(up, setup.port)
+    assert (setup.out / "summary.json").exists()
+
+
 @pytest.mark.parametrize(
     ("args", "says"),
     [
-        (["--only", "teleporter"], "'teleporter'"),
+        (["--only", "teleporter"], "teleporter not in this graph"),
         (["--vmax", "0"], "--vmax must be a positive speed"),
         (["--config", "{tmp}/missing.toml"], "no such graph file"),
     ],

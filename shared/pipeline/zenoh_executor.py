@@ -70,6 +70,7 @@ from shared.bus import (
     check_stream_name,
     data_key,
     describe_session,
+    exit_watchdog,
     health_key,
     log,
     open_session,
@@ -217,6 +218,7 @@ class _Executor:
         if self._closing:
             return  # closing takes milliseconds: let it finish
         log(f"{signal.Signals(signum).name}: stopping")
+        exit_watchdog()  # a stop on a signal must end the process, however the closing goes
         # The flag too: should the exception be swallowed (a callback Zenoh runs inline in this
         # thread catches everything), the loop still sees the stop when it wakes.
         self._signalled = True
