@@ -171,16 +171,19 @@ def image_graph(robot: str) -> GraphConfig:
     return GraphConfig.model_validate(data)
 
 
-def executor_threads() -> list[str]:
-    """Threads run_node starts (the nodes' own, their stop watchers, session openers)."""
+def executor_threads(before: set[threading.Thread] | None = None) -> list[str]:
+    """Threads run_node starts (the nodes' own, their stop watchers, session openers), but for
+    those already there ``before`` (an earlier test's opener may still wait out its timeout)."""
     return [
         t.name
         for t in threading.enumerate()
-        if t.name.startswith("node-") or t.name.endswith("-stop") or t.name == "zenoh-open"
+        if (t.name.startswith("node-") or t.name.endswith("-stop") or t.name == "zenoh-open")
+        and t not in (before or set())
     ]
 
 
 def test_image_graph_runs_at_its_rates_over_zenoh(bus: BusConfig, tool: zenoh.Session, robot: str) -> None:
+    threads_before = set(threading.enumerate())
     graph = image_graph(robot)
     arrivals: dict[str, list[float]] = defaultdict(list)
     safety: list[tuple[float, bytes]] = []
@@ -212,7 +215,7 @@ def test_image_graph_runs_at_its_rates_over_zenoh(bus: BusConfig, tool: zenoh.Se
     for watcher in watchers:
         watcher.close()
     assert stop_s < 5.0, f"stopping took {stop_s:.1f} s"
-    assert wait_until(lambda: not executor_threads(), 2.0), executor_threads()
+    assert wait_until(lambda: not executor_threads(threads_before), 2.0), executor_threads(threads_before)
 
     def rate(service: str, stream: str) -> float:
         times = arrivals[data_key(robot, service, stream)]
