@@ -7,17 +7,15 @@ process) that the test stops and joins, so nothing is left running.
 from __future__ import annotations
 
 import contextlib
-import itertools
 import json
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -70,43 +68,9 @@ from shared.pipeline.config import BusConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output, StreamKind
 from shared.pipeline.zenoh_executor import run_node
 from shared.safety import SafetyMode, StopReason
+from tests.helpers import free_port, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
-_robots = itertools.count()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
-
-
-@pytest.fixture
-def robot() -> str:
-    return f"t{os.getpid()}-{next(_robots)}"
-
-
-@pytest.fixture
-def bus() -> Iterator[BusConfig]:
-    """A router on its own port for the test; the yielded config is a client of it."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(BusConfig(router_listen=[endpoint]), "router"):
-        yield BusConfig(connect=[endpoint], connect_timeout_s=5.0)
-
-
-@pytest.fixture
-def tool(bus: BusConfig) -> Iterator[zenoh.Session]:
-    with open_session(bus, "tool") as session:
-        yield session
 
 
 @contextlib.contextmanager

@@ -13,14 +13,12 @@ import json
 import subprocess
 import time
 from collections import defaultdict
-from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import msgpack
 import numpy as np
-import pytest
 import zenoh
 from mcap.reader import make_reader
 from mcap.records import Channel, Schema
@@ -29,7 +27,7 @@ from mcap.records import Message as McapMessage
 from services.graph import FEATURE_GRAPH, GraphConfig, build_node, load_graph
 from services.logger import MAX_U32, MESSAGE_ENCODING, LoggerNode
 from services.tools.run import SimTrial
-from shared.bus import Publisher, data_key, open_session, query_health
+from shared.bus import Publisher, data_key, query_health
 from shared.messages import (
     FeatureEstimate,
     Header,
@@ -42,7 +40,7 @@ from shared.messages import (
 )
 from shared.pipeline.config import BusConfig
 from shared.safety import SafetyMode
-from tests.test_services_zenoh import free_port, running, unique_robot, wait_until
+from tests.helpers import running, unique_robot, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -188,19 +186,6 @@ def test_numbers_mcap_cannot_hold_do_not_corrupt_the_recording(tmp_path: Path) -
 
 
 # --- over Zenoh --------------------------------------------------------------------------------------
-
-
-@pytest.fixture
-def bus() -> Iterator[BusConfig]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(BusConfig(router_listen=[endpoint]), "router"):
-        yield BusConfig(connect=[endpoint], connect_timeout_s=5.0)
-
-
-@pytest.fixture
-def tool(bus: BusConfig) -> Iterator[zenoh.Session]:
-    with open_session(bus, "tool") as session:
-        yield session
 
 
 def test_the_logger_records_the_bus(tmp_path: Path, bus: BusConfig, tool: zenoh.Session) -> None:

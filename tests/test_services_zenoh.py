@@ -7,17 +7,13 @@ at the end of each test.
 
 from __future__ import annotations
 
-import contextlib
-import itertools
-import os
 import re
-import socket
 import subprocess
 import sys
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
@@ -30,9 +26,7 @@ from shared.bus import (
     Publisher,
     RawSample,
     Subscriber,
-    alive_services,
     data_key,
-    open_session,
     query_health,
     source_key,
     subscribe_robot,
@@ -55,102 +49,10 @@ from shared.messages import (
 )
 from shared.pipeline.config import BusConfig
 from shared.pipeline.node import Node
-from shared.pipeline.zenoh_executor import run_node
 from shared.safety import SafetyMode, StopReason
+from tests.helpers import free_port, running, unique_robot, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
-_robots = itertools.count()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0, period_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(period_s)
-    return predicate()
-
-
-def unique_robot() -> str:
-    return f"z{os.getpid()}-{next(_robots)}"
-
-
-@pytest.fixture
-def robot() -> str:
-    return unique_robot()
-
-
-@pytest.fixture
-def bus() -> Iterator[BusConfig]:
-    """A router on its own free port; the yielded config is a client of it."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(BusConfig(router_listen=[endpoint]), "router"):
-        yield BusConfig(connect=[endpoint], connect_timeout_s=5.0)
-
-
-@pytest.fixture
-def tool(bus: BusConfig) -> Iterator[zenoh.Session]:
-    with open_session(bus, "tool") as session:
-        yield session
-
-
-@contextlib.contextmanager
-def running(
-    nodes: Sequence[Node],
-    robot: str,
-    bus: BusConfig,
-    graph_services: Sequence[str],
-    tool: zenoh.Session | None = None,
-    start_timeout_s: float = 20.0,
-) -> Iterator[list[threading.Thread]]:
-    """Each node under ``run_node`` in its own thread until the block ends. Waits until every
-    node is ready (and, with ``tool``, until the tool sees their liveliness tokens, so that the
-    router has routed their subscribers); then sets every stop event and joins every thread."""
-    stops = [threading.Event() for _ in nodes]
-    readies = [threading.Event() for _ in nodes]
-    failures: list[tuple[str, BaseException]] = []
-
-    def target(node: Node, stop: threading.Event, ready: threading.Event) -> None:
-        try:
-            run_node(
-                node, robot, bus, graph_services, stop=stop, install_signal_handlers=False, on_ready=ready.set
-            )
-        except BaseException as error:  # handed to the test's thread
-            failures.append((node.service, error))
-            ready.set()
-
-    threads = [
-        threading.Thread(target=target, args=(n, s, r), name=f"node-{n.service}", daemon=True)
-        for n, s, r in zip(nodes, stops, readies, strict=True)
-    ]
-    for thread in threads:
-        thread.start()
-    try:
-        deadline = time.monotonic() + start_timeout_s
-        for node, ready in zip(nodes, readies, strict=True):
-            assert ready.wait(max(0.0, deadline - time.monotonic())), f"{node.service} did not start"
-        if failures:
-            raise failures[0][1]
-        if tool is not None:
-            wanted = {n.service for n in nodes}
-            assert wait_until(lambda: wanted <= alive_services(tool, robot, 0.5), 10.0)
-        yield threads
-    finally:
-        for stop in stops:
-            stop.set()
-        deadline = time.monotonic() + 10.0
-        for thread in threads:
-            thread.join(max(0.0, deadline - time.monotonic()))
-    hung = [t.name for t in threads if t.is_alive()]
-    assert not hung, f"{hung} did not stop"
-    if failures:
-        raise failures[0][1]
 
 
 def health(tool: zenoh.Session, robot: str, service: str) -> Health:

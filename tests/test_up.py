@@ -42,6 +42,7 @@ from services.graph import GraphConfig, load_graph
 from shared.bus import RawSample, open_session, subscribe_robot
 from shared.messages import RefereeStatus, SafetyStatus, TwistCommand, decode
 from shared.safety import SafetyMode
+from tests.helpers import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 VBT = [sys.executable, "-m", "services.cli"]
@@ -55,12 +56,6 @@ STATUS_KEYS = {"alive", "pid", "restarts", "health"}
 
 
 # --- set-up ----------------------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def write_scenario(path: Path, length_m: float) -> Path:

@@ -551,7 +551,8 @@ class TactileFrame:
         return bool(np.all(np.isfinite(self.xi)))
 
 
-def _bilinear(img: np.ndarray, u: float, v: float) -> float:
+def bilinear(img: np.ndarray, u: float, v: float) -> float:
+    """The image's value at (u, v) [px], bilinear between the pixel centres (clamped to the image)."""
     h, w = img.shape
     u = min(max(u, 0.0), w - 1.0)
     v = min(max(v, 0.0), h - 1.0)
@@ -806,7 +807,7 @@ class TactileRenderer:
             if X[2] >= k.z_rest or not 0.0 <= v <= k.height - 1:
                 continue
             if best is None or abs(v - k.cy) < abs(best[1] - k.cy):
-                best = np.array([col, v, _bilinear(depth, col, v)])
+                best = np.array([col, v, bilinear(depth, col, v)])
         return best
 
 

@@ -33,7 +33,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from shared.perception.render import RidgeProfile, TactileFrame, TactileRenderer
+from shared.perception.render import RidgeProfile, TactileFrame, TactileRenderer, bilinear
 from shared.sim.touch_world import TouchWorld
 from shared.tactile_model import SensorIntrinsics
 
@@ -283,19 +283,6 @@ def _runs(indices: np.ndarray, n: int, closed: bool) -> list[np.ndarray]:
     return [np.arange(a, b + 1) % n for a, b in zip(starts, stops, strict=True)]
 
 
-def _bilinear(img: np.ndarray, u: float, v: float) -> float:
-    """The image's value at (u, v) [px], bilinear between the pixel centres (as the renderer reads)."""
-    h, w = img.shape
-    u = min(max(u, 0.0), w - 1.0)
-    v = min(max(v, 0.0), h - 1.0)
-    u0, v0 = min(int(u), w - 2), min(int(v), h - 2)
-    du, dv = u - u0, v - v0
-    p = img[v0 : v0 + 2, u0 : u0 + 2].astype(np.float64)
-    return float(
-        p[0, 0] * (1 - du) * (1 - dv) + p[0, 1] * du * (1 - dv) + p[1, 0] * (1 - du) * dv + p[1, 1] * du * dv
-    )
-
-
 class WorldRenderer:
     """Tactile frames of the touch world's object: ``render(T_BC) -> TactileFrame``.
 
@@ -441,6 +428,6 @@ class WorldRenderer:
                 return contour_px, nan3, nan3.copy()
             v = v[ok]
             v_pick = float(v[int(np.argmin(np.abs(v - k.cy)))])
-            Z_gel = _bilinear(depth, float(col), v_pick)
+            Z_gel = bilinear(depth, float(col), v_pick)
             points.append(np.array([col, v_pick, Z_gel]))
         return contour_px, points[0], points[1]
