@@ -52,6 +52,9 @@ class SensorConfig(NodeConfig):
     source: str = "sim"  # sim | folder:DIR | video:FILE
     rate_hz: float = Field(15.0, gt=0.0, le=1000.0)
     loop: bool = True  # a recording starts again at its end
+    # OpenCV's threads for the simulated camera's rendering (process-wide; None: OpenCV's default).
+    # One on a small machine: a render split over cores that the other services use stalls.
+    threads: int | None = Field(None, ge=1, le=64)
 
     @field_validator("source")
     @classmethod
@@ -122,6 +125,10 @@ def build_sensor(config: SensorConfig, scenario: Scenario | None, seed: int, tri
     """The sensor node with the camera ``config.source`` names. The simulated one renders the
     scenario's object, its camera noise seeded by (seed, trial)."""
     kind, where = parse_source(config.source)
+    if config.threads is not None:
+        import cv2
+
+        cv2.setNumThreads(config.threads)
     camera: TactileCamera
     if kind == "sim":
         if scenario is None:
