@@ -568,7 +568,14 @@ def parse_only(text: str | None, graph: GraphConfig) -> list[str]:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    up = sub.add_parser("up", help="run the pipeline: the router and one process per service, supervised")
+    up = sub.add_parser(
+        "up",
+        help="run the pipeline: the router and one process per service, supervised",
+        description="Start the router and every service of the graph (default config/sim.toml: the six "
+        "services and the referee on the simulator, images in the loop) as their own processes; restart one "
+        "that dies; in simulation end when the contour is done. Ctrl-C stops everything and still writes "
+        "DIR/summary.json beside the recording DIR/*.mcap.",
+    )
     up.add_argument("--config", default=None, help=f"the graph (default {DEFAULT_GRAPH.name} in config/)")
     up.add_argument("--scenario", default=None, help="a scenario name or file (default: the graph's)")
     up.add_argument("--controller", default=None, choices=("vbt-mpc", "ibvs", "decoupled"))
