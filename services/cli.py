@@ -21,6 +21,8 @@ COMMAND_MODULES = (
     "services.tools.tune",
     "services.tools.experiments",
     "services.tools.perception_cli",
+    "services.tools.recording_cli",
+    "services.tools.replay",
 )
 
 

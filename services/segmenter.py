@@ -237,7 +237,16 @@ def build_segmenter(config: SegmenterConfig, model: TactileModel) -> SegmenterNo
     if config.method == "nnalf":
         from shared.perception.nnalf import make_nnalf_extractor  # torch only for NNaLF
 
-        nnalf = make_nnalf_extractor(weights=config.weights, threads=config.threads, device=config.device)
+        try:
+            nnalf = make_nnalf_extractor(weights=config.weights, threads=config.threads, device=config.device)
+        except ValueError:
+            raise
+        except Exception as error:  # torch's loaders raise many types for a file that is no checkpoint
+            where = config.weights or "the shipped weights"
+            first = (str(error).splitlines() or [""])[0][:120]  # torch's texts run to many lines
+            raise ValueError(
+                f"segmenter.weights: cannot load {where}: {type(error).__name__}: {first}"
+            ) from None
         extractor: Extractor = nnalf
         device = str(nnalf.segmenter.device)
     else:
