@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "services.tools.perception_cli",
     "services.tools.recording_cli",
     "services.tools.replay",
+    "services.tools.report",
 )
 
 

@@ -16,24 +16,53 @@ file, ``<robot>-<n+1>.mcap``, before the current one would grow beyond about tha
 section, counted uncompressed; a larger message gets a file of its own) or span that much log
 time; each file is complete in itself: the metadata again, every channel and schema again.
 
+Views (``views``, on by default): beside the raw channels, the Foxglove app's view of the same
+messages, which it opens with no extension (``shared/foxglove_views.py``): ``/<service>/<stream>``
+as JSON with a JSON Schema (measurements, estimates, twists, applied twists, safety states, joint
+states, health, the referee's status and report), the tactile frames as ``foxglove.RawImage``
+(``/sensor/frame/rgb``, ``/sensor/frame/depth``), the sensor pose as ``foxglove.FrameTransforms``
+(``/tf``, from the joint states, at most 30 Hz), the scenario's contour as a
+``foxglove.SceneUpdate`` (``/scene``, at the start of each file) and every service's log lines as
+``foxglove.Log`` (``/log``, from ``vbt/<robot>/<service>/log``). Their ``log_time`` and
+``publish_time`` are their raw message's. A view that cannot be made (a payload that is not a valid
+message) is counted, and its raw message recorded all the same. ``views = false``: raw channels
+only, a leaner file.
+
+Live view (``foxglove_port``, None by default): the same view channels and schemas served over
+Foxglove's WebSocket protocol (foxglove-sdk's server, on ``foxglove_host``; port 0 takes a free
+one), for the Foxglove app to connect to while the pipeline runs; stopped when the logger closes.
+A server that cannot start (the port in use) is an error in health; the recording goes on.
+
+Speed: a logger process keeps frame-sized buffers in its heap (``keep_large_buffers``: glibc
+otherwise maps and faults in every one afresh) and compresses a chunk that is mostly sensor noise,
+which LZ4 hardly shrinks, at LZ4's fast setting (``adaptive_lz4``); ``benchmarks/logger_speed.py``
+measures what it keeps up with.
+
 Inputs: every stream (the executor hands the logger everything it sees on the bus).
 """
 
 from __future__ import annotations
 
+import ctypes
 import json
 import subprocess
+import sys
+import types
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, BinaryIO, ClassVar
+from typing import TYPE_CHECKING, Any, BinaryIO, ClassVar
 
+import foxglove
+import lz4.frame
+import numpy as np
 from mcap.writer import CompressionType, Writer
 from pydantic import Field
 
-from shared.messages import Message
+from shared.foxglove_views import ViewChannel, ViewMessage, Views
+from shared.messages import LogLine, Message, MessageError, ServiceState
 from shared.pipeline.config import NodeConfig
-from shared.pipeline.node import Emits, Node
+from shared.pipeline.node import NS, Emits, Node
 
 if TYPE_CHECKING:
     from services.graph import GraphConfig
@@ -47,6 +76,12 @@ CHANNEL_RECORD_BYTES = 64  # a channel record beside its topic (and a schema's b
 RETRY_OPEN_NS = 1_000_000_000  # a file that could not be opened is tried again this much later
 NEVER = 2**62  # the writer's own chunk size: the node decides when a chunk ends
 AGE_CHECKS_PER_CHUNK = 10  # timer ticks per chunk_max_s when the graph gives the logger no rate
+LOG_SUFFIX = "/log"  # vbt/<robot>/<service>/log: the executor's LogLine stream of each service
+LIVE_SCENE_PERIOD_NS = NS  # the live view sends the contour again this often: a late client sees it
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (<malloc.h>)
+LZ4_FAST = -64  # LZ4's fast acceleration (a negative level): near memcpy speed, little compression
+LZ4_PROBE_BYTES = 4096
+LZ4_INCOMPRESSIBLE = 0.75  # a probe kept above this share of its size: the chunk is mostly sensor noise
 
 
 class LoggerConfig(NodeConfig):
@@ -56,12 +91,49 @@ class LoggerConfig(NodeConfig):
     chunk_max_s: float = Field(1.0, gt=0.0, le=3600.0)
     max_file_bytes: int | None = Field(None, ge=1 << 16)  # then the next file
     max_file_s: float | None = Field(None, gt=0.0)  # log time one file may span
+    views: bool = True  # Foxglove's view channels beside the raw ones (false: raw only)
+    foxglove_port: int | None = Field(None, ge=0, le=65535)  # serve the views live (0: a free port)
+    foxglove_host: str = "127.0.0.1"  # "0.0.0.0" for a Foxglove app on another machine
 
 
 @dataclass
 class _Stream:
     topic: str
     model: type[Message] | None
+
+
+class _LiveView:
+    """The view channels served over Foxglove's WebSocket protocol: foxglove-sdk's server, on a
+    context of its own (so that two loggers in one process, as in tests, never share channels)."""
+
+    def __init__(self, host: str, port: int, name: str) -> None:
+        self.context = foxglove.Context()
+        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
+        self.port = self.server.port
+        self._channels: dict[str, Any] = {}
+        self.sent = 0
+
+    def send(self, message: ViewMessage, log_time_ns: int) -> None:
+        channel = self._channels.get(message.channel.topic)
+        if channel is None:
+            spec = message.channel
+            channel = self._channels[spec.topic] = foxglove.Channel(
+                spec.topic,
+                schema=foxglove.Schema(
+                    name=spec.schema_name, encoding=spec.schema_encoding, data=spec.schema_data
+                ),
+                message_encoding=spec.message_encoding,
+                context=self.context,
+            )
+        channel.log(message.data, log_time=log_time_ns)
+        self.sent += 1
+
+    def close(self) -> None:
+        try:
+            for channel in self._channels.values():
+                channel.close()
+        finally:
+            self.server.stop()
 
 
 class LoggerNode(Node):
@@ -74,6 +146,7 @@ class LoggerNode(Node):
         robot: str,
         stream_types: Mapping[str, type[Message]],
         metadata: Mapping[str, str],
+        contour: tuple[np.ndarray, bool] | None = None,
     ) -> None:
         # The timer only checks the open chunk's age: ten times per chunk_max_s by default.
         rate = config.rate_hz or min(AGE_CHECKS_PER_CHUNK / config.chunk_max_s, 100.0)
@@ -87,25 +160,49 @@ class LoggerNode(Node):
         self._writer: Writer | None = None
         self._schemas: dict[str, int] = {}  # in the current file
         self._channels: dict[str, int] = {}  # in the current file
+        self._view_schemas: dict[tuple[str, str], int] = {}  # (name, encoding) -> id, in the current file
+        self._view_channels: dict[str, int] = {}  # topic -> id, in the current file
         self._streams: dict[str, _Stream] = {}  # every stream seen, in order (for the next file)
+        self._views = Views(contour)
+        self._live: _LiveView | None = None
+        self._live_scene_ns: int | None = None  # when the live view last sent the contour
         self._next_n = 0  # the file number to try next
         self._chunk_bytes = 0  # the open chunk's messages, uncompressed
         self._chunk_first_ns: int | None = None  # its oldest message's log time
-        self._file_messages = 0
+        self._file_messages = 0  # raw messages in the current file
         self._file_first_ns: int | None = None
-        self.messages = 0
+        self.messages = 0  # raw messages recorded
         self.bytes = 0
         self.files = 0
         self.chunks = 0
         self.unwritten = 0
+        self.view_messages = 0  # view messages written to the file
+        self.view_failures = 0  # messages whose views could not be made (their raw one recorded)
+        self.live_error: str | None = None  # the live view could not start
+        self.live_failures = 0  # messages the live view could not send
         self._retry_ns = 0
 
+    @property
+    def live_port(self) -> int | None:
+        """The live view's port (the one taken, where foxglove_port is 0); None without one."""
+        return None if self._live is None else self._live.port
+
     def on_start(self, now_ns: int) -> Emits:
-        self._open()
+        if self.config.foxglove_port is not None:
+            try:
+                self._live = _LiveView(
+                    self.config.foxglove_host, self.config.foxglove_port, f"vbt-mpc {self.robot}"
+                )
+            except Exception as error:  # the port in use, say: the recording matters more
+                self.live_error = (
+                    f"live view on {self.config.foxglove_host}:{self.config.foxglove_port}: {error}"
+                )
+                self.report_error(self.live_error)
+        self._open(now_ns)
         return []
 
-    def _open(self) -> None:
-        """The next free ``<robot>-<n>.mcap``: its metadata, and every stream seen so far."""
+    def _open(self, now_ns: int) -> None:
+        """The next free ``<robot>-<n>.mcap``: its metadata, every stream seen so far, the scene."""
         out = Path(self.config.out_dir)
         out.mkdir(parents=True, exist_ok=True)
         while True:
@@ -122,6 +219,7 @@ class LoggerNode(Node):
         self._file_messages, self._file_first_ns = 0, None
         self._chunk_bytes, self._chunk_first_ns = 0, None
         self._schemas, self._channels = {}, {}
+        self._view_schemas, self._view_channels = {}, {}
         try:
             self._writer = Writer(self._file, chunk_size=NEVER, compression=CompressionType.LZ4)
             self._writer.start(profile="", library="vbt-mpc logger")
@@ -129,7 +227,14 @@ class LoggerNode(Node):
                 self._writer.add_metadata(name, {"value": value})
             for stream in self._streams:
                 self._channel(stream)
+            if self.config.views:
+                for view in self._views.channels:
+                    self._view_channel(view)
             self._writer.flush()  # the header and metadata reach the disk before any data
+            if self.config.views:
+                scene = self._views.scene(now_ns)  # each file shows the object by itself
+                if scene is not None:
+                    self._write_view(scene, now_ns)
         except BaseException:
             # A disk full or gone: no half-open writer; on_record tries again a second later.
             self._writer = None
@@ -141,10 +246,16 @@ class LoggerNode(Node):
         """The next file, for the message at hand (counted as unwritten if that fails)."""
         self._retry_ns = log_time_ns + RETRY_OPEN_NS
         try:
-            self._open()
+            self._open(log_time_ns)
         except BaseException:
             self.unwritten += 1
             raise
+
+    def _model(self, stream: str) -> type[Message] | None:
+        model = self.stream_types.get(stream)
+        if model is None and stream.endswith(LOG_SUFFIX):
+            return LogLine  # every service's log lines (the executor's, not a node's output)
+        return model
 
     def _channel(self, stream: str) -> int:
         channel = self._channels.get(stream)
@@ -152,14 +263,44 @@ class LoggerNode(Node):
             assert self._writer is not None
             known = self._streams.get(stream)
             if known is None:
-                known = self._streams[stream] = _Stream(
-                    f"vbt/{self.robot}/{stream}", self.stream_types.get(stream)
-                )
+                known = self._streams[stream] = _Stream(f"vbt/{self.robot}/{stream}", self._model(stream))
             channel = self._channels[stream] = self._writer.register_channel(
                 topic=known.topic, message_encoding=MESSAGE_ENCODING, schema_id=self._schema(known.model)
             )
             self._chunk_bytes += CHANNEL_RECORD_BYTES + len(known.topic)  # they go in the open chunk
         return channel
+
+    def _view_channel(self, view: ViewChannel) -> int:
+        channel = self._view_channels.get(view.topic)
+        if channel is None:
+            assert self._writer is not None
+            key = (view.schema_name, view.schema_encoding)
+            schema = self._view_schemas.get(key)
+            if schema is None:
+                schema = self._view_schemas[key] = self._writer.register_schema(
+                    view.schema_name, view.schema_encoding, view.schema_data
+                )
+                self._chunk_bytes += CHANNEL_RECORD_BYTES + len(view.schema_data)
+            channel = self._view_channels[view.topic] = self._writer.register_channel(
+                topic=view.topic, message_encoding=view.message_encoding, schema_id=schema
+            )
+            self._chunk_bytes += CHANNEL_RECORD_BYTES + len(view.topic)
+        return channel
+
+    def _write_view(self, view: ViewMessage, log_time_ns: int) -> None:
+        writer = self._writer
+        assert writer is not None
+        writer.add_message(
+            self._view_channel(view.channel),
+            log_time=log_time_ns,
+            data=view.data,
+            publish_time=view.publish_time,
+            sequence=view.sequence & MAX_U32,
+        )
+        if self._chunk_first_ns is None:
+            self._chunk_first_ns = log_time_ns
+        self._chunk_bytes += MESSAGE_RECORD_BYTES + len(view.data)
+        self.view_messages += 1
 
     def _flush_chunk(self) -> None:
         """End the open chunk and hand everything to the OS (a SIGKILL keeps what is there)."""
@@ -187,12 +328,52 @@ class LoggerNode(Node):
     def on_timer(self, now_ns: int) -> Emits:
         if self._chunk_too_old(now_ns):
             self._flush_chunk()
+        live = self._live
+        if live is not None and (
+            self._live_scene_ns is None or now_ns - self._live_scene_ns >= LIVE_SCENE_PERIOD_NS
+        ):
+            # A scene sent once would be lost on a client that connects later: send it again.
+            self._live_scene_ns = now_ns
+            scene = self._views.scene(now_ns, numbered=False)
+            if scene is not None:
+                self._send_live([scene], now_ns)
         return []
+
+    def _make_views(self, stream: str, payload: bytes, publish_time_ns: int, seq: int) -> list[ViewMessage]:
+        """The message's views, if views go anywhere; none (counted) if they cannot be made."""
+        if not self.config.views and self._live is None:
+            return []
+        try:
+            return self._views.convert(stream, self._model(stream), payload, publish_time_ns, seq)
+        except MessageError as error:  # not a valid message: recorded raw, as it travelled
+            self.view_failures += 1
+            if self.view_failures == 1:
+                self.report_error(f"no view of {stream}: {error}")
+        return []
+
+    def _send_live(self, views: list[ViewMessage], log_time_ns: int) -> None:
+        assert self._live is not None
+        try:
+            for view in views:
+                self._live.send(view, log_time_ns)
+        except Exception as error:  # the live view must never cost the recording a message
+            self.live_failures += 1
+            if self.live_failures == 1:
+                self.report_error(f"live view: {type(error).__name__}: {error}")
 
     def on_record(
         self, stream: str, payload: bytes, log_time_ns: int, publish_time_ns: int, seq: int
     ) -> None:
         """One message seen on the bus (``stream`` is "service/stream")."""
+        # The header is read unvalidated, and MCAP's fields are uint32 and uint64: a number the
+        # writer cannot pack raises halfway through the record and corrupts the chunk. So the
+        # sequence wraps, as a 32-bit counter does, and a time out of range is the arrival time.
+        log_time_ns = min(max(log_time_ns, 0), MAX_U64)
+        if not 0 <= publish_time_ns <= MAX_U64:
+            publish_time_ns = log_time_ns
+        views = self._make_views(stream, payload, publish_time_ns, seq)
+        if self._live is not None:
+            self._send_live(views, log_time_ns)  # before the file: a full disk does not stop it
         if self._writer is None:
             # The next file could not be opened (the error is in the health answer): try again
             # once a second, and count what goes unrecorded meanwhile.
@@ -200,13 +381,11 @@ class LoggerNode(Node):
                 self.unwritten += 1
                 return
             self._reopen(log_time_ns)
-        # The header is read unvalidated, and MCAP's fields are uint32 and uint64: a number the
-        # writer cannot pack raises halfway through the record and corrupts the chunk. So the
-        # sequence wraps, as a 32-bit counter does, and a time out of range is the arrival time.
-        log_time_ns = min(max(log_time_ns, 0), MAX_U64)
-        if not 0 <= publish_time_ns <= MAX_U64:
-            publish_time_ns = log_time_ns
-        record_bytes = MESSAGE_RECORD_BYTES + len(payload)
+        if not self.config.views:
+            views = []
+        record_bytes = (
+            MESSAGE_RECORD_BYTES + len(payload) + sum(MESSAGE_RECORD_BYTES + len(v.data) for v in views)
+        )
         if self._rotate_before(log_time_ns, record_bytes):
             self._finish()
             self._reopen(log_time_ns)
@@ -222,10 +401,12 @@ class LoggerNode(Node):
             self._chunk_first_ns = log_time_ns
         if self._file_first_ns is None:
             self._file_first_ns = log_time_ns
-        self._chunk_bytes += record_bytes
+        self._chunk_bytes += MESSAGE_RECORD_BYTES + len(payload)
         self._file_messages += 1
         self.messages += 1
         self.bytes += len(payload)
+        for view in views:
+            self._write_view(view, log_time_ns)
         if self._chunk_bytes >= self.config.chunk_size_bytes:
             self._flush_chunk()
 
@@ -253,7 +434,15 @@ class LoggerNode(Node):
                 file.close()
 
     def close(self) -> None:
-        self._finish()
+        live, self._live = self._live, None
+        try:
+            self._finish()
+        finally:
+            if live is not None:
+                live.close()
+
+    def health_state(self) -> ServiceState:
+        return ServiceState.DEGRADED if self.live_error is not None else ServiceState.READY
 
     def health_details(self) -> dict[str, float | int | str | bool | None]:
         return {
@@ -264,6 +453,12 @@ class LoggerNode(Node):
             "chunks": self.chunks,
             "file_messages": self._file_messages,
             "unwritten": self.unwritten,
+            "views": self.config.views,
+            "view_messages": self.view_messages,
+            "view_failures": self.view_failures,
+            "live_port": self.live_port,
+            "live_sent": 0 if self._live is None else self._live.sent,
+            "live_failures": self.live_failures,
         }
 
 
@@ -299,11 +494,66 @@ def recording_metadata(graph: GraphConfig) -> dict[str, str]:
     }
 
 
+def scenario_contour(graph: GraphConfig) -> tuple[np.ndarray, bool] | None:
+    """The scenario's contour (points N x 3 in the base frame, closed) for the scene; None without."""
+    scenario = graph.scenario()
+    if scenario is None:
+        return None
+    contour = scenario.object.contour()
+    return np.asarray(contour.points, dtype=float), bool(contour.closed)
+
+
 def build(graph: GraphConfig) -> LoggerNode:
-    return LoggerNode(graph.logger, graph.robot, graph.stream_types, recording_metadata(graph))
+    contour = (
+        scenario_contour(graph) if graph.logger.views or graph.logger.foxglove_port is not None else None
+    )
+    return LoggerNode(graph.logger, graph.robot, graph.stream_types, recording_metadata(graph), contour)
+
+
+def keep_large_buffers() -> None:
+    """Have glibc keep freed frame-sized buffers in the heap. By default a buffer above its mmap
+    threshold (128 KB at first) is mapped fresh and unmapped on each free; every frame's payload
+    and its images then fault in page by page: that made a depth image's encoding 8 times
+    slower (170 against 22 us for 300 KB). Process-wide, so only the logger's own process."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None)
+        libc.mallopt(M_MMAP_THRESHOLD, 16 << 20)
+        libc.mallopt(M_TRIM_THRESHOLD, 128 << 20)
+    except (OSError, AttributeError):  # another C library: only slower
+        pass
+
+
+def adaptive_lz4(data: bytes) -> bytes:
+    """A chunk as an LZ4 frame, at LZ4's default effort where that pays (small messages: about
+    half the size) and at its fast acceleration where it does not: tactile images are sensor
+    noise to LZ4 (0.9 to 1.0 of their size, at 300 to 600 MB/s; accelerated, 5 GB/s). Three
+    slices of the chunk, compressed first, say which it is (the images dominate its bytes)."""
+    n = len(data)
+    if n >= 8 * LZ4_PROBE_BYTES:
+        probe = b"".join(data[i : i + LZ4_PROBE_BYTES] for i in (n // 4, n // 2, 3 * n // 4))
+        if len(lz4.frame.compress(probe)) > LZ4_INCOMPRESSIBLE * len(probe):
+            return lz4.frame.compress(data, compression_level=LZ4_FAST)
+    return lz4.frame.compress(data)
+
+
+def use_adaptive_lz4() -> bool:
+    """Have mcap's writers in this process compress chunks with :func:`adaptive_lz4` (mcap's
+    Writer calls ``lz4.frame.compress`` at the default effort and has no setting for it). Still
+    LZ4 frames, which every reader reads; process-wide, so only the logger's own process. False
+    where this mcap is not the one it was written for (then chunks are compressed as before)."""
+    import mcap.writer
+
+    if getattr(getattr(mcap.writer, "lz4", None), "frame", None) is not lz4.frame:
+        return False
+    mcap.writer.lz4 = types.SimpleNamespace(frame=types.SimpleNamespace(compress=adaptive_lz4))  # type: ignore[attr-defined]
+    return True
 
 
 def main(graph: GraphConfig) -> None:
     from shared.pipeline.zenoh_executor import run_node
 
+    keep_large_buffers()
+    use_adaptive_lz4()
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

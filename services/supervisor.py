@@ -12,7 +12,8 @@ On Ctrl-C or SIGTERM it stops the services in reverse graph order (the logger, w
 recording, after the others; the router last), waiting a few seconds for each before killing its
 process group, and still writes ``DIR/summary.json``: the referee's trial metrics (those of
 `vbt run`), plus ``services`` (each one's pid, restarts and measured rate), the capture-to-twist
-latency and the safety stops. The logger's recording is ``DIR/*.mcap``.
+latency and the safety stops. The logger's recording is ``DIR/*.mcap``; the run ends with its report
+(`vbt report`'s figures, summary and page) in ``DIR/report/``.
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ BACKOFF_MAX_S = 8.0
 HEALTHY_AFTER_S = 30.0  # a child up this long has its back-off reset
 STOP_WAIT_S = 3.0  # SIGTERM, then this long, then SIGKILL
 ROUTER = "router"
+FOXGLOVE_PORT = 8765  # the Foxglove app's usual port
 CONFIG_ERROR = 2  # the exit code of a service whose graph section cannot be built
 SUPERVISOR = "supervisor"  # its health queryable (restarts, pids) for `vbt status`
 # Each service's main stream: its rate is the service's rate in the summary.
@@ -313,6 +315,7 @@ class Supervisor:
 
     def run(self) -> int:
         self.out.mkdir(parents=True, exist_ok=True)
+        earlier = set(self.out.glob("*.mcap"))  # an earlier run's recording is not this run's report
         config = self.out / "graph.json"
         config.write_text(self.graph.to_json())
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -368,7 +371,21 @@ class Supervisor:
         summary = self.summary()
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         self._print_summary(summary)
+        self._write_report(sorted(set(self.out.glob("*.mcap")) - earlier))
         return 130 if self.stop_signal is not None else code
+
+    def _write_report(self, files: list[Path]) -> None:
+        """DIR/report/ from this run's recording, as `vbt run` writes its own: after the summary,
+        which nothing here can undo (a failure is logged; the exit status stays the run's)."""
+        if "logger" not in self.names:
+            _log("no logger in this run: no recording, no report")
+            return
+        try:
+            from services.tools.report import write_run_report
+
+            write_run_report(files, self.out / "report", log=_log)
+        except KeyboardInterrupt:  # a second Ctrl-C: the signal handlers are the default ones again
+            _log("the report was interrupted")
 
     def _on_signal(self, signum: int, frame: Any) -> None:
         if self.stop_signal is None:
@@ -554,6 +571,17 @@ def percentiles(values: Sequence[float]) -> dict[str, float | None]:
     return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))}
 
 
+def with_live_view(graph: GraphConfig, port: int, host: str) -> GraphConfig:
+    """The graph with its logger serving the recording's channels live to the Foxglove app."""
+    if "logger" not in graph.nodes:
+        raise ValueError("--foxglove: the live view is the logger's, and this graph has no logger")
+    if not 0 <= port <= 65535:
+        raise ValueError(f"--foxglove: a port is 0 to 65535, got {port}")
+    data = graph.model_dump(mode="json")
+    data["logger"].update(foxglove_port=port, foxglove_host=host, views=True)
+    return GraphConfig.model_validate(data)
+
+
 def parse_only(text: str | None, graph: GraphConfig) -> list[str]:
     if text is None:
         return [ROUTER, *graph.nodes]
@@ -574,7 +602,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         description="Start the router and every service of the graph (default config/sim.toml: the six "
         "services and the referee on the simulator, images in the loop) as their own processes; restart one "
         "that dies; in simulation end when the contour is done. Ctrl-C stops everything and still writes "
-        "DIR/summary.json beside the recording DIR/*.mcap.",
+        "DIR/summary.json beside the recording DIR/*.mcap, and the report of the recording in DIR/report/.",
     )
     up.add_argument("--config", default=None, help=f"the graph (default {DEFAULT_GRAPH.name} in config/)")
     up.add_argument("--scenario", default=None, help="a scenario name or file (default: the graph's)")
@@ -587,6 +615,20 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--out", default=None, help="output folder (default runs/up-SCENARIO-CONTROLLER)")
     up.add_argument(
         "--only", default=None, help=f"comma-separated services to start (of {', '.join(SERVICES)}, router)"
+    )
+    up.add_argument(
+        "--foxglove",
+        type=int,
+        nargs="?",
+        const=FOXGLOVE_PORT,
+        default=None,
+        metavar="PORT",
+        help=f"serve the live streams to the Foxglove app (WebSocket; port {FOXGLOVE_PORT} by default)",
+    )
+    up.add_argument(
+        "--foxglove-host",
+        default="127.0.0.1",
+        help="where the live view listens (0.0.0.0 for a Foxglove app on another machine)",
     )
     up.set_defaults(func=cmd_up)
 
@@ -608,6 +650,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         name = "pipeline" if scenario is None else scenario.name
         out = Path(args.out or f"runs/up-{name}-{graph.controller.name}")
         graph = graph.with_changes(out_dir=str(out))
+        if args.foxglove is not None:
+            graph = with_live_view(graph, args.foxglove, args.foxglove_host)
         names = parse_only(args.only, graph)
     except ValueError as error:
         print(f"vbt up: {error}", file=sys.stderr)

@@ -3,6 +3,8 @@
 Keys (``KEY_ROOT`` = ``vbt``):
 
 - data: ``vbt/<robot>/<service>/<stream>`` (no ``@``: Zenoh reserves it);
+- log lines: ``vbt/<robot>/<service>/log`` (:class:`LogLine`, what :func:`log` printed; so no
+  node's stream may be called ``log``: the Zenoh executor refuses one);
 - liveliness tokens: ``vbt/<robot>/alive/<service>`` (declared once a node has started: alive
   means ready);
 - the health queryable: ``vbt/<robot>/<service>/health`` (answers :class:`Health`);
@@ -21,6 +23,7 @@ exit, so sessions are only handed out by :func:`open_session` (a context manager
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import os
 import sys
@@ -35,13 +38,24 @@ from typing import Any, Generic, Literal, TypeVar
 import msgpack
 import zenoh
 
-from shared.messages import Health, Message, MessageError, decode, encode
+from shared.messages import (
+    MAX_LOG_TEXT,
+    Header,
+    Health,
+    LogLevel,
+    LogLine,
+    Message,
+    MessageError,
+    decode,
+    encode,
+)
 from shared.pipeline.config import BusConfig, check_robot_name
 from shared.pipeline.node import NS, StreamKind
 
 KEY_ROOT = "vbt"
 ALIVE = "alive"  # the key segment of liveliness tokens (so no service may be called that)
 HEALTH = "health"  # the health queryable's last segment (so no stream or request may be)
+LOG_STREAM = "log"  # every service's log lines: vbt/<robot>/<service>/log (LogLine)
 
 Role = Literal["service", "router", "tool"]
 M = TypeVar("M", bound=Message)
@@ -313,12 +327,90 @@ class OnceLog:
             return True
 
 
-def log(text: str) -> None:
-    """A plain line on stderr (the supervisor prefixes the service's name)."""
+def log(text: str, level: LogLevel = LogLevel.INFO) -> None:
+    """A plain line on stderr (the supervisor prefixes the service's name) and, in a service the
+    Zenoh executor runs, on the bus too (:class:`LogPublisher`: dropped rather than queued)."""
     try:
         print(text, file=sys.stderr, flush=True)
     except Exception:  # a closed stderr, or a print a signal handler interrupted: never fatal
         pass
+    if getattr(_log_guard, "active", False):
+        return  # a line logged while this thread publishes one (a signal handler's): stderr only
+    try:
+        sink = _log_sinks.get(threading.get_ident(), _NO_SINK)
+        if sink is _NO_SINK:
+            # A thread no executor owns (Zenoh's callbacks, a watchdog): the newest executor's sink.
+            sink = next(reversed(_log_fallback.values()), None)
+    except RuntimeError:  # another thread changed the sinks just then: this line stays on stderr
+        return
+    if sink is None:
+        return
+    _log_guard.active = True
+    try:
+        sink(text, level)
+    except BaseException:  # never fatal, and never logged (that would come back here)
+        pass
+    finally:
+        _log_guard.active = False
+
+
+LogSink = Callable[[str, LogLevel], None]
+_NO_SINK: Any = object()
+_log_guard = threading.local()
+# Where each executor's thread sends its lines (None: stderr only, as a recorder's do), and the
+# sinks in the order they were installed, for the threads no executor owns. Dicts: a line read
+# under the GIL sees either the old or the new entry, never a torn one.
+_log_sinks: dict[int, LogSink | None] = {}
+_log_fallback: dict[int, LogSink] = {}
+
+
+def install_log_sink(sink: LogSink | None) -> Callable[[], None]:
+    """Send the calling thread's :func:`log` lines to ``sink`` too (None: stderr only; other
+    threads' lines then never come here); returns what undoes it. One per thread."""
+    ident = threading.get_ident()
+    _log_sinks[ident] = sink
+    if sink is not None:
+        _log_fallback[ident] = sink
+
+    def remove() -> None:
+        _log_sinks.pop(ident, None)
+        _log_fallback.pop(ident, None)
+
+    return remove
+
+
+class LogPublisher:
+    """A service's log lines as :class:`LogLine` on ``vbt/<robot>/<service>/log``, so that a
+    recorder has them: background priority and congestion DROP (a line must never hold up the
+    service), numbered per service. Called from any thread; what fails is counted, never logged."""
+
+    def __init__(self, session: zenoh.Session, robot: str, service: str) -> None:
+        self.key = data_key(robot, service, LOG_STREAM)
+        self.service = service
+        self.published = 0
+        self.failed = 0
+        self._seq = itertools.count()  # next() is atomic under the GIL: threads get distinct numbers
+        self._publisher = session.declare_publisher(
+            self.key, priority=zenoh.Priority.BACKGROUND, congestion_control=zenoh.CongestionControl.DROP
+        )
+
+    def __call__(self, text: str, level: LogLevel) -> None:
+        try:
+            line = LogLine(
+                header=Header(stamp_ns=time.time_ns(), seq=next(self._seq)),
+                level=level,
+                text=text[:MAX_LOG_TEXT],
+                service=self.service,
+            )
+            # A fresh buffer, not the thread's shared packer: this may run inside a signal handler.
+            self._publisher.put(msgpack.packb(line.model_dump(mode="python"), use_bin_type=True))
+            self.published += 1
+        except Exception:
+            self.failed += 1
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._publisher.undeclare()
 
 
 _watchdog_started = False
@@ -336,7 +428,7 @@ def exit_watchdog(seconds: float = EXIT_DEADLINE_S) -> None:
 
     def watch() -> None:
         time.sleep(seconds)
-        log(f"still closing after {seconds:g} s: exiting now")
+        log(f"still closing after {seconds:g} s: exiting now", LogLevel.WARNING)
         os._exit(0)
 
     threading.Thread(target=watch, name="exit-watchdog", daemon=True).start()
@@ -484,7 +576,10 @@ class RawSubscriber:
                 self.callback_errors += 1
                 self.last_error = f"{type(error).__name__}: {error}"[:300]
                 if self._log.first((type(error), str(error)[:80])):
-                    log(f"subscriber {self.key_expr}: {''.join(traceback.format_exception(error)).rstrip()}")
+                    log(
+                        f"subscriber {self.key_expr}: {''.join(traceback.format_exception(error)).rstrip()}",
+                        LogLevel.ERROR,
+                    )
             except BaseException:
                 pass
 
@@ -594,7 +689,7 @@ class AliveWatcher:
         except BaseException as error:  # on a Zenoh thread: nothing may escape
             try:
                 self.callback_errors += 1
-                log(f"liveliness watcher: {type(error).__name__}: {error}")
+                log(f"liveliness watcher: {type(error).__name__}: {error}", LogLevel.ERROR)
             except BaseException:
                 pass
 

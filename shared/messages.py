@@ -336,6 +336,26 @@ class TrialReport(Message):
     metrics: dict[str, Any]
 
 
+class LogLevel(enum.StrEnum):
+    DEBUG = "debug"
+    INFO = "info"
+    WARNING = "warning"
+    ERROR = "error"
+
+
+MAX_LOG_TEXT = 8192  # [characters] a traceback fits; a runaway line is cut, not dropped
+
+
+class LogLine(Message):
+    """A line a service logged (``shared.bus.log``): it goes to the service's stderr and, from the
+    Zenoh executor, on ``vbt/<robot>/<service>/log`` too, so that the recording has it. Stamped
+    when logged."""
+
+    level: LogLevel = LogLevel.INFO
+    text: str = Field(max_length=MAX_LOG_TEXT)
+    service: str = Field(max_length=64)
+
+
 # --- the wire --------------------------------------------------------------------------------------
 
 _local = threading.local()
@@ -392,5 +412,6 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         Health,
         RefereeStatus,
         TrialReport,
+        LogLine,
     )
 }

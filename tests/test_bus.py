@@ -55,6 +55,8 @@ from shared.messages import (
     Header,
     Health,
     JointState,
+    LogLevel,
+    LogLine,
     Message,
     RefereeStatus,
     SafetyStatus,
@@ -262,6 +264,7 @@ def message_samples() -> dict[str, Message]:
         "TrialReport": TrialReport(
             header=h, end_reason="done", metrics={"rmse": [0.1, 0.2], "completed": True}
         ),
+        "LogLine": LogLine(header=h, level=LogLevel.INFO, text="ready", service="ticker"),
     }
 
 
@@ -628,7 +631,7 @@ def test_subscribe_robot_sees_every_stream(bus: BusConfig, tool: zenoh.Session, 
         seen.append(sample)
 
     with_callback = subscribe_robot(tool, robot, callback)
-    into_queue = subscribe_robot(tool, robot, maxlen=8)
+    into_queue = subscribe_robot(tool, robot, pattern="*/q", maxlen=8)  # not the ticker's log lines
     with running(Ticker(50.0), robot, bus):
         assert wait_until(lambda: len(seen) >= 3 and len(into_queue.queue) >= 3)
     assert with_callback.callback_errors == 1

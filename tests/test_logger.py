@@ -49,7 +49,9 @@ def logged_graph(out_dir: Path, robot: str = "sim") -> GraphConfig:
     """The feature-level graph on the straight edge, with the logger recording into ``out_dir``."""
     graph = load_graph(FEATURE_GRAPH)
     graph = graph.with_changes(scenario="straight-edge", out_dir=str(out_dir), nodes=[*graph.nodes, "logger"])
-    return GraphConfig.model_validate({**graph.model_dump(mode="json"), "robot": robot})
+    data = graph.model_dump(mode="json")
+    data["logger"]["views"] = False  # the raw channels only: the views have their own tests (test_views.py)
+    return GraphConfig.model_validate({**data, "robot": robot})
 
 
 @dataclass

@@ -14,6 +14,8 @@ from shared.messages import (
     Header,
     Health,
     JointState,
+    LogLevel,
+    LogLine,
     Message,
     MessageError,
     RefereeStatus,
@@ -96,6 +98,7 @@ def examples() -> list[Message]:
             length_m=0.17,
         ),
         TrialReport(header=h(), end_reason="completed", metrics={"rmse": {"r": 1e-4}, "completed": True}),
+        LogLine(header=h(), level=LogLevel.WARNING, text="input 'frame' rejected", service="segmenter"),
     ]
 
 

@@ -70,7 +70,7 @@ def write_graph(tmp: Path, robot: str, bus: BusConfig, **logger: Any) -> Path:
     data = load_graph(DEFAULT_GRAPH).model_dump(mode="json")
     data["robot"] = robot
     data["bus"] = {"connect": bus.connect, "connect_timeout_s": 10.0}
-    data["logger"] |= {"out_dir": str(tmp / "rec"), **logger}
+    data["logger"] |= {"out_dir": str(tmp / "rec"), "views": False, **logger}
     path = tmp / "graph.json"
     path.write_text(json.dumps(data))
     load_graph(path)  # valid before a process is started on it
@@ -363,7 +363,7 @@ def digest(path: Path) -> str:
 
 def small_recording(path: Path, n: int = 50) -> Path:
     types = {"controller/twist": TwistCommand}
-    node = LoggerNode(LoggerConfig(out_dir=str(path)), "r", types, {"graph": "{}"})
+    node = LoggerNode(LoggerConfig(out_dir=str(path), views=False), "r", types, {"graph": "{}"})
     node.start(0)
     for i in range(n):
         message = twist()
@@ -415,7 +415,9 @@ def test_bad_input_is_refused_clearly(tmp_path: Path, capsys: pytest.CaptureFixt
 
 
 def test_a_chunk_holds_at_most_chunk_max_s_even_when_the_bus_goes_quiet(tmp_path: Path) -> None:
-    node = LoggerNode(LoggerConfig(out_dir=str(tmp_path)), "r", {"controller/twist": TwistCommand}, {})
+    node = LoggerNode(
+        LoggerConfig(out_dir=str(tmp_path), views=False), "r", {"controller/twist": TwistCommand}, {}
+    )
     assert node.rate_hz == 10.0  # the age is checked ten times per chunk_max_s
     node.start(0)
     payload = encode(twist())
@@ -439,7 +441,7 @@ def test_a_chunk_holds_at_most_chunk_max_s_even_when_the_bus_goes_quiet(tmp_path
 
 def test_files_rotate_by_size_each_complete_with_every_channel(tmp_path: Path) -> None:
     limit = 1 << 16
-    config = LoggerConfig(out_dir=str(tmp_path), max_file_bytes=limit, chunk_size_bytes=8192)
+    config = LoggerConfig(out_dir=str(tmp_path), max_file_bytes=limit, chunk_size_bytes=8192, views=False)
     types = {"controller/twist": TwistCommand, "estimator/estimate": FeatureEstimate}
     node = LoggerNode(config, "r", types, {"graph": "{}", "version": "1"})
     node.start(0)
@@ -471,7 +473,7 @@ def test_files_rotate_by_size_each_complete_with_every_channel(tmp_path: Path) -
 
 
 def test_a_torn_chunk_ends_the_reading_and_a_damaged_one_is_skipped(tmp_path: Path) -> None:
-    config = LoggerConfig(out_dir=str(tmp_path / "rec"), chunk_size_bytes=4096)
+    config = LoggerConfig(out_dir=str(tmp_path / "rec"), chunk_size_bytes=4096, views=False)
     node = LoggerNode(config, "r", {"controller/twist": TwistCommand}, {"graph": "{}"})
     node.start(0)
     originals = []
@@ -525,7 +527,10 @@ def test_a_torn_chunk_ends_the_reading_and_a_damaged_one_is_skipped(tmp_path: Pa
 def test_a_file_that_cannot_be_opened_is_retried_and_what_it_missed_counted(tmp_path: Path) -> None:
     out = tmp_path / "rec"
     node = LoggerNode(
-        LoggerConfig(out_dir=str(out), max_file_s=1.0), "r", {"controller/twist": TwistCommand}, {}
+        LoggerConfig(out_dir=str(out), max_file_s=1.0, views=False),
+        "r",
+        {"controller/twist": TwistCommand},
+        {},
     )
     node.start(0)
     payload = encode(twist())

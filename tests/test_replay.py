@@ -75,11 +75,13 @@ class Sent:
 
 
 def recorded(path: Path) -> list[Sent]:
-    """The recording's messages in log-time order (the mcap package itself: the ground truth)."""
+    """The recording's bus traffic in log-time order (the mcap package itself: the ground truth),
+    its raw channels; the Foxglove views ("/...") are no bus traffic, and the replay leaves them."""
     with path.open("rb") as f:
         return [
             Sent(channel.topic.split("/", 2)[2], message.log_time, message.data)
             for _, channel, message in make_reader(f).iter_messages(log_time_order=True)
+            if channel.topic.startswith("vbt/")
         ]
 
 

@@ -72,6 +72,9 @@ class SimTrial:
         end = self.scenario.max_duration_s + _GRACE_S if until_s is None else until_s
         start = time.perf_counter()
         self.executor.run(end, stop=lambda: referee.done, after_event=progress)
+        if referee.done:
+            # The verdict's instant to its end: the logger gets the report the referee just published.
+            self.executor.run(self.executor.now_ns / 1e9)
         self.wall_time_s += time.perf_counter() - start
 
     def close(self) -> None:
@@ -122,12 +125,17 @@ def trial_graph(
     delayed_update: bool = True,
     controller_overrides: dict[str, Any] | None = None,
     out_dir: str | None = None,
+    record: bool = False,
 ) -> GraphConfig:
-    """The base graph set up for one trial (the command line's choices)."""
+    """The base graph set up for one trial (the command line's choices); with ``record`` the
+    logger records it into ``out_dir``, without it the graph has no logger (the tuning and the
+    experiments need no recording, and go faster without)."""
     graph = base.with_changes(
         scenario=scenario, controller=controller, trial=trial, seed=seed, vmax_mps=vmax, out_dir=out_dir
     )
     data = graph.model_dump(mode="json")
+    nodes = [n for n in data["nodes"] if n != "logger"]
+    data["nodes"] = [*nodes, "logger"] if record else nodes
     data["estimator"]["delayed_update"] = delayed_update
     data["controller"]["overrides"] = {**data["controller"]["overrides"], **(controller_overrides or {})}
     return GraphConfig.model_validate(data)
@@ -145,8 +153,10 @@ def run_trials(
     level: str = "feature",
     graph: GraphConfig | None = None,
     out_dir: str | None = None,
+    record: bool = False,
 ) -> list[TrialResult]:
-    """Trials 1..N of a scenario (N: ``trials`` or the scenario's) with one controller."""
+    """Trials 1..N of a scenario (N: ``trials`` or the scenario's) with one controller; with
+    ``record``, each trial's recording in ``out_dir``."""
     scenario = load_scenario(scenario_arg)
     n_trials = trials if trials is not None else scenario.trials
     if n_trials < 1:
@@ -157,7 +167,16 @@ def run_trials(
     results = []
     for trial in range(1, n_trials + 1):
         g = trial_graph(
-            base, scenario_arg, controller, trial, seed, vmax, delayed_update, controller_overrides, out_dir
+            base,
+            scenario_arg,
+            controller,
+            trial,
+            seed,
+            vmax,
+            delayed_update,
+            controller_overrides,
+            out_dir=out_dir,
+            record=record,
         )
         bar = tqdm(
             total=1.0,
@@ -214,6 +233,7 @@ def _mean_or_none(values: list[float | None]) -> float | None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from services.tools.figures import write_trial_figures
+    from services.tools.report import write_run_report
 
     if args.config is not None and args.level is not None:
         print("vbt run: give --level or --config, not both (a graph file says its level)", file=sys.stderr)
@@ -226,6 +246,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ValueError(f"--vmax must be a positive speed [m/s], got {args.vmax}")
         scenario = load_scenario(args.scenario)
         out = Path(args.out or f"runs/{scenario.name}-{args.controller}")
+        recording = out / "recording"
+        earlier = set(recording.glob("*.mcap"))
         results = run_trials(
             args.scenario,
             args.controller,
@@ -234,7 +256,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             args.seed,
             level=args.level or "feature",
             graph=graph,
-            out_dir=str(out / "recording"),
+            out_dir=str(recording),
+            record=True,
         )
     except (ValueError, FileNotFoundError) as error:
         print(f"vbt run: {error}", file=sys.stderr)
@@ -244,6 +267,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     title = f"{summary['scenario']}, {args.controller}, vmax {summary['vmax'] * 100:.2f} cm/s"
     write_trial_figures(results, results[0].xi_desired, out, title)
+    # The report from this run's recordings only (an earlier run into the same folder left its own).
+    report_ok = write_run_report(sorted(set(recording.glob("*.mcap")) - earlier), out / "report", title)
     agg = summary["aggregate"]
     print(f"{agg['completed']}/{agg['trials']} trials completed; results in {out}/summary.json")
     for t in summary["trials"]:
@@ -253,7 +278,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             f"  trial {t['trial']}: {t['end_reason']}, completion {t['completion']:.0%}, "
             f"settled {settle}, rmse {rmse}"
         )
-    return 0
+    return 0 if report_ok else 1
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:

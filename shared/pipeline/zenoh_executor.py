@@ -5,7 +5,9 @@ with real time (``time.time_ns()``) and real transport:
 
 1. it opens a session (:func:`shared.bus.open_session`; a client waits for its router), declares
    a publisher per output, a bounded subscriber per input (``Input.queue`` messages, or only the
-   newest), the health queryable and one queryable per request;
+   newest), the health queryable and one queryable per request; from then on the service's
+   :func:`shared.bus.log` lines also go on ``vbt/<robot>/<service>/log`` (``LogLine``,
+   dropped rather than queued; a recorder's stay on stderr, or it would record its own);
 2. calls ``node.start(now)``, then declares the liveliness token ``vbt/<robot>/alive/<service>``:
    alive means ready, so a node that loads a network for seconds is not alive until it has;
 3. watches the robot's liveliness tokens and calls ``on_graph_ready(now)`` once every service of
@@ -58,7 +60,9 @@ import zenoh
 from pydantic import ValidationError
 
 from shared.bus import (
+    LOG_STREAM,
     AliveWatcher,
+    LogPublisher,
     OnceLog,
     OpenCancelledError,
     Publisher,
@@ -72,6 +76,7 @@ from shared.bus import (
     describe_session,
     exit_watchdog,
     health_key,
+    install_log_sink,
     log,
     open_session,
     pack_answer,
@@ -80,7 +85,7 @@ from shared.bus import (
     robot_pattern,
     source_key,
 )
-from shared.messages import Header, Health, Message, MessageError, ServiceState, encode
+from shared.messages import Header, Health, LogLevel, Message, MessageError, ServiceState, encode
 from shared.pipeline.config import BusConfig, check_robot_name
 from shared.pipeline.node import NS, Emit, Node
 
@@ -149,6 +154,8 @@ class _Executor:
             check_stream_name(stream)
         for name in node.requests:
             check_stream_name(name, "request name")
+        if LOG_STREAM in node.outputs or LOG_STREAM in node.requests:
+            raise ValueError(f"{self.service}: {LOG_STREAM!r} is the key of its log lines; it is no stream")
         clash = sorted(set(node.requests) & set(node.outputs))
         if clash:
             raise ValueError(f"{self.service}: {clash} are both requests and streams (one key each)")
@@ -166,6 +173,8 @@ class _Executor:
         self._publishers: dict[str, Publisher[Message]] = {}
         self._ports: list[_Port] = []
         self._recording: RawSubscriber | None = None  # every data key, for a recorder (a logger)
+        self._log_publisher: LogPublisher | None = None
+        self._remove_log_sink: Callable[[], None] | None = None
         self._declared: list[zenoh.Queryable[None]] = []
         self._token: zenoh.LivelinessToken | None = None
         self._watcher: AliveWatcher | None = None
@@ -206,7 +215,8 @@ class _Executor:
                 try:
                     self.node.close()
                 except Exception as error:
-                    log(f"close() raised: {''.join(traceback.format_exception(error)).rstrip()}")
+                    trace = "".join(traceback.format_exception(error)).rstrip()
+                    log(f"close() raised: {trace}", LogLevel.ERROR)
         except (_SignalStop, OpenCancelledError):
             pass  # a stop on request (the process exits 0), or before the bus was even joined
         finally:
@@ -241,6 +251,13 @@ class _Executor:
 
     def _serve(self, session: zenoh.Session, on_ready: Callable[[], None] | None) -> None:
         node = self.node
+        # From here on this thread's log lines also go on the bus (start's included). A recorder's
+        # stay on stderr: it would record its own lines, and a failing write log about itself.
+        if node.records_all:
+            self._remove_log_sink = install_log_sink(None)
+        else:
+            self._log_publisher = LogPublisher(session, self.robot, self.service)
+            self._remove_log_sink = install_log_sink(self._log_publisher)
         for stream, spec in node.outputs.items():
             self._publishers[stream] = Publisher(
                 session, data_key(self.robot, self.service, stream), spec.message, spec.kind
@@ -289,6 +306,8 @@ class _Executor:
         for item in pending:
             self._finish(item.key, item.query, None)
         closers: list[Callable[[], None]] = []
+        if self._remove_log_sink is not None:
+            closers.append(self._remove_log_sink)  # first: a line logged while closing is stderr's
         if self._token is not None:
             closers.append(self._token.undeclare)
         if self._watcher is not None:
@@ -298,11 +317,13 @@ class _Executor:
         if self._recording is not None:
             closers.append(self._recording.close)
         closers += [publisher.close for publisher in self._publishers.values()]
+        if self._log_publisher is not None:
+            closers.append(self._log_publisher.close)
         for close in closers:
             try:
                 close()
             except Exception as error:  # the session's close, next, ends the rest anyway
-                log(f"undeclaring: {type(error).__name__}: {error}")
+                log(f"undeclaring: {type(error).__name__}: {error}", LogLevel.WARNING)
 
     # --- the loop -------------------------------------------------------------------------------
 
@@ -416,7 +437,7 @@ class _Executor:
             text = f"input {port.name!r} ({port.source}) rejected: {error}"
             self._errors.append(text[:300])
             if self._log.first(("rejected", port.name, str(error)[:40])):
-                log(text)
+                log(text, LogLevel.WARNING)
             return
         self._call(f"on_input({port.name!r})", self.node.on_input, port.name, message, time.time_ns())
 
@@ -437,9 +458,9 @@ class _Executor:
             last = traceback.extract_tb(error.__traceback__)[-1:] or [None]
             place = (last[0].filename, last[0].lineno) if last[0] is not None else None
             if self._log.first((counter, type(error), place)):
-                log(f"{text}\n{''.join(traceback.format_exception(error)).rstrip()}")
+                log(f"{text}\n{''.join(traceback.format_exception(error)).rstrip()}", LogLevel.ERROR)
         elif self._log.first((counter, text[:60])):
-            log(text)
+            log(text, LogLevel.ERROR)
 
     # --- publishing -----------------------------------------------------------------------------
 
@@ -490,7 +511,7 @@ class _Executor:
             text = f"publishing on {publisher.key} failed: {type(error).__name__}: {error}"
             self._errors.append(text[:300])
             if self._log.first(("publish", publisher.key, type(error))):
-                log(text)
+                log(text, LogLevel.ERROR)
 
     # --- queries --------------------------------------------------------------------------------
 
@@ -610,6 +631,8 @@ class _Executor:
         details["executor.callback_errors"] = sum(p.subscriber.callback_errors for p in self._ports)
         for port in self._ports:
             details[f"executor.dropped.{port.name}"] = port.subscriber.dropped
+        if self._log_publisher is not None:
+            details["executor.log_lines"] = self._log_publisher.published
         if self._recording is not None:
             # A recorder that falls behind loses the oldest samples: its health must say so.
             details["executor.dropped.recording"] = self._recording.queue.dropped
