@@ -33,10 +33,12 @@ Foxglove's WebSocket protocol (foxglove-sdk's server, on ``foxglove_host``; port
 one), for the Foxglove app to connect to while the pipeline runs; stopped when the logger closes.
 A server that cannot start (the port in use) is an error in health; the recording goes on.
 
-Speed: a logger process keeps frame-sized buffers in its heap (``keep_large_buffers``: glibc
-otherwise maps and faults in every one afresh) and stores a chunk that is mostly sensor noise,
-which LZ4 cannot shrink, in LZ4's uncompressed blocks (``adaptive_lz4``); its executor wakes for
-batches of samples, not for each; ``benchmarks/logger_speed.py`` measures what it keeps up with.
+Speed: the file is written by ``shared/mcap_writer.py`` (what ``mcap``'s Writer writes, byte for
+byte, at a fraction of its cost per message); a logger process keeps frame-sized buffers in its
+heap (``keep_large_buffers``: glibc otherwise maps and faults in every one afresh) and stores a
+chunk that is mostly sensor noise, which LZ4 cannot shrink, in LZ4's uncompressed blocks
+(``adaptive_lz4``); its executor wakes for batches of samples, not for each;
+``benchmarks/logger_speed.py`` measures what it keeps up with.
 
 Inputs: every stream (the executor hands the logger everything it sees on the bus).
 """
@@ -47,7 +49,6 @@ import ctypes
 import json
 import subprocess
 import sys
-import types
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,10 +57,10 @@ from typing import TYPE_CHECKING, Any, BinaryIO, ClassVar
 import foxglove
 import lz4.frame
 import numpy as np
-from mcap.writer import CompressionType, Writer
 from pydantic import Field
 
 from shared.foxglove_views import ViewChannel, ViewMessage, Views
+from shared.mcap_writer import LeanMcapWriter
 from shared.messages import LogLine, Message, MessageError, ServiceState
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import NS, Emits, Node
@@ -74,7 +75,6 @@ MAX_U32, MAX_U64 = 2**32 - 1, 2**64 - 1  # MCAP's sequence and times
 MESSAGE_RECORD_BYTES = 31 + 16
 CHANNEL_RECORD_BYTES = 64  # a channel record beside its topic (and a schema's beside its text)
 RETRY_OPEN_NS = 1_000_000_000  # a file that could not be opened is tried again this much later
-NEVER = 2**62  # the writer's own chunk size: the node decides when a chunk ends
 AGE_CHECKS_PER_CHUNK = 10  # timer ticks per chunk_max_s when the graph gives the logger no rate
 LOG_SUFFIX = "/log"  # vbt/<robot>/<service>/log: the executor's LogLine stream of each service
 LIVE_SCENE_PERIOD_NS = NS  # the live view sends the contour again this often: a late client sees it
@@ -164,7 +164,7 @@ class LoggerNode(Node):
         self.metadata = dict(metadata)
         self.path: Path | None = None
         self._file: BinaryIO | None = None
-        self._writer: Writer | None = None
+        self._writer: LeanMcapWriter | None = None
         self._schemas: dict[str, int] = {}  # in the current file
         self._channels: dict[str, int] = {}  # in the current file
         self._view_schemas: dict[tuple[str, str], int] = {}  # (name, encoding) -> id, in the current file
@@ -228,7 +228,7 @@ class LoggerNode(Node):
         self._schemas, self._channels = {}, {}
         self._view_schemas, self._view_channels = {}, {}
         try:
-            self._writer = Writer(self._file, chunk_size=NEVER, compression=CompressionType.LZ4)
+            self._writer = LeanMcapWriter(self._file, adaptive_lz4)
             self._writer.start(profile="", library="vbt-mpc logger")
             for name, value in self.metadata.items():
                 self._writer.add_metadata(name, {"value": value})
@@ -532,7 +532,7 @@ def keep_large_buffers() -> None:
         pass
 
 
-def stored_lz4(data: bytes) -> bytes:
+def stored_lz4(data: bytes | bytearray) -> bytes:
     """``data`` as an LZ4 frame of uncompressed blocks (the frame format's own way to carry bytes
     it cannot shrink; every LZ4 reader reads it): one copy, no compressor's pass over the data."""
     view = memoryview(data)
@@ -544,7 +544,7 @@ def stored_lz4(data: bytes) -> bytes:
     return b"".join(parts)
 
 
-def adaptive_lz4(data: bytes) -> bytes:
+def adaptive_lz4(data: bytes | bytearray) -> bytes:
     """A chunk as an LZ4 frame, at LZ4's default effort where that pays (small messages: about
     half the size) and stored where it does not: tactile images are sensor noise to LZ4 (its
     fast setting keeps 1.0001 of their size, at 0.2 ms a MB here, for nothing). Three slices of
@@ -561,22 +561,8 @@ def adaptive_lz4(data: bytes) -> bytes:
     return lz4.frame.compress(data)
 
 
-def use_adaptive_lz4() -> bool:
-    """Have mcap's writers in this process compress chunks with :func:`adaptive_lz4` (mcap's
-    Writer calls ``lz4.frame.compress`` at the default effort and has no setting for it). Still
-    LZ4 frames, which every reader reads; process-wide, so only the logger's own process. False
-    where this mcap is not the one it was written for (then chunks are compressed as before)."""
-    import mcap.writer
-
-    if getattr(getattr(mcap.writer, "lz4", None), "frame", None) is not lz4.frame:
-        return False
-    mcap.writer.lz4 = types.SimpleNamespace(frame=types.SimpleNamespace(compress=adaptive_lz4))  # type: ignore[attr-defined]
-    return True
-
-
 def main(graph: GraphConfig) -> None:
     from shared.pipeline.zenoh_executor import run_node
 
     keep_large_buffers()
-    use_adaptive_lz4()
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

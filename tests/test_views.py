@@ -46,7 +46,6 @@ from services.logger import (
     adaptive_lz4,
     scenario_contour,
     stored_lz4,
-    use_adaptive_lz4,
 )
 from services.tools.run import SimTrial
 from shared.bus import Publisher, data_key, install_log_sink, log, query_health
@@ -675,24 +674,20 @@ def test_sensor_noise_is_stored_what_compresses_is_compressed_and_files_read_bac
     for size in (0, 1, LZ4_STORED_BLOCK, LZ4_STORED_BLOCK + 3, 2 * LZ4_STORED_BLOCK + 1):
         data = rng.integers(0, 256, size, dtype=np.uint8).tobytes()
         assert lz4.frame.decompress(stored_lz4(data)) == data
-    import mcap.writer
-
-    before = mcap.writer.lz4
-    try:
-        assert use_adaptive_lz4()
-        node = LoggerNode(LoggerConfig(out_dir=str(tmp_path)), "r", {"sensor/frame": TactileFrame}, {})
-        node.start(NS)
-        frame = TactileFrame(
-            header=Header(stamp_ns=NS),
-            rgb=rng.integers(0, 256, (240, 320, 3), dtype=np.uint8),
-            depth_m=np.frombuffer(depth, np.float32).reshape(240, 320),
-        )
-        for i in range(6):
-            frame.header.seq = i
-            node.on_record("sensor/frame", encode(frame), NS + i, NS + i, i)
-        node.close()
-    finally:
-        mcap.writer.lz4 = before
+    node = LoggerNode(LoggerConfig(out_dir=str(tmp_path)), "r", {"sensor/frame": TactileFrame}, {})
+    node.start(NS)
+    frame = TactileFrame(
+        header=Header(stamp_ns=NS),
+        rgb=rng.integers(0, 256, (240, 320, 3), dtype=np.uint8),
+        depth_m=np.frombuffer(depth, np.float32).reshape(240, 320),
+    )
+    for i in range(6):
+        frame.header.seq = i
+        node.on_record("sensor/frame", encode(frame), NS + i, NS + i, i)
+    node.close()
+    # The frames' chunks went to the file stored, not compressed.
+    size = (tmp_path / "r-0.mcap").stat().st_size
+    assert size > 6 * 2 * len(depth)
     _, by_topic = read(tmp_path / "r-0.mcap")
     assert [r.sequence for r in by_topic["vbt/r/sensor/frame"]] == list(range(6))
     assert len(by_topic["/sensor/frame/depth"]) == 6 and node.chunks >= 3

@@ -43,6 +43,7 @@ reads DEGRADED while a handler raised or emitted wrongly in the last 10 s.
 from __future__ import annotations
 
 import heapq
+import io
 import math
 import os
 import signal
@@ -94,6 +95,7 @@ RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldes
 # a logger's CPU): once this many wait, or the oldest has waited RECORDING_LATENCY_NS.
 RECORDING_BATCH = 64
 RECORDING_LATENCY_NS = 100_000_000
+HEADER_READ_BYTES = 256  # a recorder reads a message's header from this many bytes at a time
 MAX_ERRORS = 8  # the executor's own latest errors kept for the health answer
 MAX_PENDING_QUERIES = 64  # queries waiting for the loop; beyond, answered "busy" at once
 DEGRADED_WINDOW_S = 10.0  # a handler fault this recent turns READY into DEGRADED
@@ -431,8 +433,9 @@ class _Executor:
         _, service, stream = parsed
         stamp, seq = sample.received_ns, 0
         try:
-            unpacker = msgpack.Unpacker(raw=False)
-            unpacker.feed(sample.payload)
+            # From a view of the payload, a few hundred bytes at a time: feeding a frame whole
+            # would copy its half a megabyte for a header of fifty bytes.
+            unpacker = msgpack.Unpacker(io.BytesIO(sample.payload), raw=False, read_size=HEADER_READ_BYTES)
             if unpacker.read_map_header() > 0 and unpacker.unpack() == "header":
                 header = unpacker.unpack()
                 stamp, seq = int(header["stamp_ns"]), int(header["seq"])
