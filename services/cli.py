@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "services.tools.recording_cli",
     "services.tools.replay",
     "services.tools.report",
+    "services.tools.bringup",
 )
 
 

@@ -20,6 +20,7 @@ frame Z in metres, ``z_rest`` where the gel is not pressed.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -51,6 +52,14 @@ def _colour_change(
     ratio /= np.median(ratio[::4, ::4].reshape(-1, 3), axis=0)
     ratio -= 1.0
     return ratio, np.abs(ratio * bg).max(axis=2)
+
+
+def colour_change(
+    rgb: np.ndarray, background: np.ndarray, blur_sigma_px: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The colour change of ``rgb`` against the no-contact ``background``, as the model sees it:
+    the per-channel ratio (H, W, 3) and its largest channel in 8-bit levels (H, W)."""
+    return _colour_change(np.asarray(rgb), np.asarray(background), blur_sigma_px)
 
 
 def _touched(levels: np.ndarray, threshold: float) -> np.ndarray:
@@ -183,13 +192,17 @@ def fit_colour_to_gradient(
     degree: int = 3,
     blur_sigma_px: float = 1.0,
     rng: np.random.Generator | None = None,
+    known: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> ColourGradientModel:
     """Fit the colour-to-gradient model on calibration presses.
 
     ``frames``: presses with their true gel depth (``TactileFrame.depth``; for a real calibration,
     the depth of the fitted ball's imprint); ``backgrounds``: the no-contact image for each frame,
     or one for all. Every pixel near the contact is used, and as many untouched ones again (so
-    that an unchanged colour maps to a zero gradient).
+    that an unchanged colour maps to a zero gradient). ``known``: per frame, instead, two (H, W)
+    bool masks, the pixels whose depth is known (a real press: the cap where the gel conforms to
+    the ball) and the pixels known untouched (gradient zero); the gel's rim between them, whose
+    shape a real press does not reveal, is left out.
     """
     k = intrinsics or SensorIntrinsics()
     if not frames:
@@ -202,18 +215,25 @@ def fit_colour_to_gradient(
         bgs = list(backgrounds)
     if len(bgs) != len(frames):
         raise ValueError(f"{len(frames)} frames but {len(bgs)} backgrounds")
+    if known is not None and len(known) != len(frames):
+        raise ValueError(f"{len(frames)} frames but {len(known)} known-pixel masks")
     rng = rng if rng is not None else np.random.default_rng(0)
     feats, targets, noise = [], [], []
-    for frame, bg in zip(frames, bgs, strict=True):
+    for i, (frame, bg) in enumerate(zip(frames, bgs, strict=True)):
         rgb = _check_image("frame.rgb", frame.rgb, k)
         bg = _check_image("background", bg, k)
         if frame.depth.shape != (k.height, k.width):
             raise ValueError(f"frame.depth must be {(k.height, k.width)}, got {frame.depth.shape}")
         q, levels = _colour_change(rgb, bg, blur_sigma_px)
         gx, gy = depth_gradients(frame.depth, k)
-        moved = (k.z_rest - frame.depth) > 1e-6
-        near = cv2.dilate(moved.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
-        far = ~cv2.dilate(moved.astype(np.uint8), np.ones((31, 31), np.uint8)).astype(bool)
+        if known is not None:
+            near, far = (np.asarray(m, dtype=bool) for m in known[i])
+            if near.shape != (k.height, k.width) or far.shape != near.shape:
+                raise ValueError(f"known masks must be {(k.height, k.width)}, got {near.shape}, {far.shape}")
+        else:
+            moved = (k.z_rest - frame.depth) > 1e-6
+            near = cv2.dilate(moved.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+            far = ~cv2.dilate(moved.astype(np.uint8), np.ones((31, 31), np.uint8)).astype(bool)
         if far.any():
             noise.append(levels[far])
         v, u = np.nonzero(near)
