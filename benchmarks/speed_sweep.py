@@ -10,18 +10,24 @@ seed 0, in worker processes). Per controller and scenario it reports:
 - ``fastest_at_paper_rmse_m_per_s``: the fastest v_max at which, besides, every trial's RMSE of r,
   beta, alpha and delta is at or below the paper's (0.48 mm, 0.046 rad, 0.030 rad, 0.20 mm).
 
-"Fastest" is the grid's: a speed between two grid points is not tried. Prints one row per run and
-ends with one line of JSON. The whole sweep takes a few minutes on 2 cores; ``--scenarios``,
-``--controllers``, ``--speeds`` and ``--trials`` narrow it (the tests run one small case).
+"Fastest" is the grid's: a speed between two grid points is not tried. ``--corner-angles A ...``
+adds one-corner scenarios (3 cm of straight edge, a left turn by A degrees, 3 cm more; `corner`
+is the hexagon's 60) and ``sharpest_corner_deg``: per controller, the largest turn up to which
+every one in the list was followed at the first speed of the grid (0.5 cm/s by default). Prints
+one row per run and ends with one line of JSON. The whole sweep takes a few minutes on 2 cores;
+``--scenarios``, ``--controllers``, ``--speeds`` and ``--trials`` narrow it (the tests run one
+small case).
 
     .venv/bin/python benchmarks/speed_sweep.py [--scenarios s-shape hexagon square]
         [--controllers vbt-mpc decoupled ibvs] [--speeds 0.01 0.02] [--trials N] [--out DIR]
+        [--corner-angles 90 110 120 135 150]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import tempfile
 from pathlib import Path
@@ -34,8 +40,54 @@ from services.tools.experiments import CONTROLLERS, RunSpec, _meets_paper, run_a
 SPEEDS = {  # v_max grids [m/s]
     "s-shape": (0.01, 0.013, 0.015, 0.02, 0.03),
     "hexagon": (0.004, 0.005, 0.006, 0.008, 0.01),
-    "square": (0.002, 0.003, 0.005),
+    "square": (0.003, 0.005, 0.008, 0.01),
 }
+CORNER_SPEED = 0.005  # [m/s] the one-corner scenarios' speed when no --speeds are given
+CORNER_EDGE_M = 0.03
+
+
+def corner_scenario(turn_deg: float, folder: Path) -> Path:
+    """A one-corner scenario file: an edge, a left turn by turn_deg degrees, another edge."""
+    a = math.radians(turn_deg)
+    end = [CORNER_EDGE_M * (1.0 + math.cos(a)), CORNER_EDGE_M * math.sin(a)]
+    path = folder / f"corner-{turn_deg:g}.toml"
+    path.write_text(
+        f"""name = "corner-{turn_deg:g}"
+description = "one corner, a left turn by {turn_deg:g} degrees (benchmarks/speed_sweep.py)"
+vmax_mps = {CORNER_SPEED}
+max_duration_s = 30.0
+
+[object]
+kind = "polyline"
+points_m = [[0.0, 0.0], [{CORNER_EDGE_M}, 0.0], [{end[0]:.9f}, {end[1]:.9f}]]
+
+[start]
+r_m = [0.0005, 0.0005]
+beta_rad = [0.05, 0.05]
+delta_m = [0.0005, 0.0005]
+arc_m = [0.01, 0.01]
+"""
+    )
+    return path
+
+
+def sharpest_corner(summaries: list[dict], angles: list[float]) -> dict[str, float | None]:
+    """{controller: the largest turn [deg] up to which every listed corner completed, or None}."""
+    names = {f"corner-{a:g}": a for a in angles}
+    done: dict[str, dict[float, bool]] = {}
+    for s in summaries:
+        if s["scenario"] in names:
+            ok = all(t["completed"] for t in s["trials"])
+            done.setdefault(s["controller"], {})[names[s["scenario"]]] = ok
+    out: dict[str, float | None] = {}
+    for controller, by_angle in done.items():
+        best = None
+        for a in sorted(by_angle):
+            if not by_angle[a]:
+                break
+            best = a
+        out[controller] = best
+    return out
 
 
 def fastest(summaries: list[dict], criterion: str) -> dict[str, dict[str, float | None]]:
@@ -52,7 +104,7 @@ def fastest(summaries: list[dict], criterion: str) -> dict[str, dict[str, float 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenarios", nargs="+", default=list(SPEEDS))
+    parser.add_argument("--scenarios", nargs="*", default=list(SPEEDS))
     parser.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
     parser.add_argument(
         "--speeds", nargs="+", type=float, default=None, help="one grid for every scenario [m/s]"
@@ -60,7 +112,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--trials", type=int, default=None, help="trials per run (default: the scenario's)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     parser.add_argument("--out", type=Path, default=None, help="keep each run's summary and figures here")
+    parser.add_argument(
+        "--corner-angles",
+        nargs="+",
+        type=float,
+        default=None,
+        help="also one-corner scenarios turning by these angles [deg], at the first --speeds (0.5 cm/s)",
+    )
     args = parser.parse_args(argv)
+    if args.corner_angles is not None and not all(0 < a < 180 for a in args.corner_angles):
+        parser.error("--corner-angles: every turn must lie between 0 and 180 degrees")
     if args.speeds is not None and not all(v > 0 for v in args.speeds):
         parser.error("--speeds: every speed must be positive")
     if args.trials is not None and args.trials < 1:
@@ -76,6 +137,15 @@ def main(argv: list[str] | None = None) -> int:
     ]
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp)
+        if args.corner_angles:
+            folder = out / "scenarios"
+            folder.mkdir(parents=True, exist_ok=True)
+            speed = args.speeds[0] if args.speeds else CORNER_SPEED
+            specs += [
+                RunSpec(str(corner_scenario(a, folder)), controller, vmax=speed, trials=args.trials)
+                for a in args.corner_angles
+                for controller in args.controllers
+            ]
         summaries = run_all(specs, out, args.workers)
     for s in summaries:
         trials = s["trials"]
@@ -88,14 +158,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{worst['r'] * 1e3:.3f} mm, beta {worst['beta']:.3f}, alpha {worst['alpha']:.3f} rad, "
             f"delta {worst['delta'] * 1e3:.3f} mm)"
         )
-    print(
-        json.dumps(
-            {
-                "fastest_at_paper_rmse_m_per_s": fastest(summaries, "paper"),
-                "fastest_completing_m_per_s": fastest(summaries, "completing"),
-            }
-        )
-    )
+    result: dict[str, object] = {
+        "fastest_at_paper_rmse_m_per_s": fastest(summaries, "paper"),
+        "fastest_completing_m_per_s": fastest(summaries, "completing"),
+    }
+    if args.corner_angles:
+        result["sharpest_corner_deg"] = sharpest_corner(summaries, args.corner_angles)
+    print(json.dumps(result))
     return 0
 
 

@@ -2,7 +2,8 @@
 
 On each estimate it asks the safety monitor whether the arm may move (shared/safety.py: contact,
 band, fresh measurements, a valid state); if so it runs the controller (VBT-MPC, IBVS or the
-decoupled law, by name) and publishes its twist, else a zero twist. Each control step also
+decoupled law, by name; with the estimate's curvature and the newest measured corner) and
+publishes its twist, else a zero twist. Each control step also
 publishes the safety state. Its timer (``rate_hz``) catches a silent estimator: no estimate for
 three control periods stops the arm within one more. A stop is left automatically in simulation
 (``resume = "auto"``) or only on request (``vbt resume``), and only with a measurement in contact
@@ -25,6 +26,7 @@ import numpy as np
 from pydantic import Field
 
 from shared.controllers import CONTROLLERS, Controller, ControlStatus, make_controller
+from shared.controllers.corner import CornerObservation
 from shared.controllers.gains import load_tuned_overrides
 from shared.messages import (
     AppliedTwist,
@@ -148,7 +150,10 @@ class ControllerNode(Node):
             return self._publish(now_ns, verdict, np.zeros(6), None)
         if not was_running:
             self.controller.reset()  # a resume: nothing carried over from before the stop
-        out = self.controller.step(t, self.view.x, curvature=estimate.curvature)
+        corner = None
+        if estimate.corner is not None and estimate.corner_stamp_ns is not None:
+            corner = CornerObservation(np.asarray(estimate.corner), self.seconds(estimate.corner_stamp_ns))
+        out = self.controller.step(t, self.view.x, curvature=estimate.curvature, corner=corner)
         self.steps += 1
         if out.status is not ControlStatus.OK:
             self.solver_failures += 1

@@ -5,7 +5,8 @@ Each tick it propagates the features to now with the sensor twist the newest joi
 that arrived at their capture stamps (out of order is fine; a frame stamped ahead of the clock
 waits until the clock passes it, or is dropped if it is more than ``max_future_s`` ahead), and
 publishes the estimate with what the safety monitor needs: the newest frame's stamp, the newest
-contact's, the count of frames in a row without a contour.
+contact's (a frame the EKF's gate rejected does not count: after a run of outliers longer than the
+monitor's measurement age the arm stops), the count of frames in a row without a contour.
 
 Inputs: ``measurement`` (ContourMeasurement, segmenter/measurement), ``joint_state`` (JointState,
 bridge/joint_state). Output: ``estimate`` (FeatureEstimate).
@@ -19,7 +20,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 from pydantic import Field
 
-from shared.estimator import EKFConfig, FeatureEKF
+from shared.estimator import REASON_OUTLIER, EKFConfig, FeatureEKF
 from shared.kinematics import Gen3Kinematics
 from shared.messages import ContourMeasurement, FeatureEstimate, JointState, ServiceState
 from shared.pipeline.config import NodeConfig
@@ -58,6 +59,7 @@ class EstimatorNode(Node):
         self.pending: list[ContourMeasurement] = []
         self.joint_state: JointState | None = None
         self.last_frame_ns: int | None = None
+        self.corner: tuple[np.ndarray, int] | None = None  # the newest frame's corner, its stamp
         self.last_contact_ns: int | None = None
         self.missing_frames = 0
         self.frames = 0
@@ -99,15 +101,16 @@ class EstimatorNode(Node):
             stamp = m.header.stamp_ns
             if self.last_frame_ns is None or stamp > self.last_frame_ns:
                 self.last_frame_ns = stamp
+                # Passed on to the controller (docs/design.md, "Curves and corners").
+                self.corner = None if m.corner is None else (np.asarray(m.corner), stamp)
             if not m.contact:
                 self.missing_frames += 1
                 continue
             self.missing_frames = 0
-            if self.last_contact_ns is None or stamp > self.last_contact_ns:
-                self.last_contact_ns = stamp
             y = np.concatenate([m.s1, m.s2])
             capture_t = self.seconds(stamp)
             if not self.ekf.initialized:
+                self._contact(stamp)
                 try:
                     # The first frame starts the filter at its capture time; it then catches up.
                     self.ekf.initialize(capture_t, y)
@@ -116,8 +119,14 @@ class EstimatorNode(Node):
                     self.report_error(f"cannot start from frame {m.header.seq}: {error}")
                     continue
                 self.ekf.predict(t, nu)
-            else:
-                self.ekf.update(capture_t, y)
+            # A contour the gate rejects (a distractor, a jump) is no evidence that the estimate
+            # holds: only the frames the filter takes keep the safety monitor's contact fresh.
+            elif self.ekf.update(capture_t, y).reason != REASON_OUTLIER:
+                self._contact(stamp)
+
+    def _contact(self, stamp: int) -> None:
+        if self.last_contact_ns is None or stamp > self.last_contact_ns:
+            self.last_contact_ns = stamp
 
     def _estimate(self, now_ns: int) -> FeatureEstimate:
         if self.ekf.initialized:
@@ -137,6 +146,8 @@ class EstimatorNode(Node):
             applied_measurement_stamp_ns=applied_ns,
             curvature=self.ekf.curvature if self.ekf.initialized else 0.0,
             curvature_var=self.ekf.curvature_variance if self.ekf.initialized else 0.0,
+            corner=None if self.corner is None else self.corner[0],
+            corner_stamp_ns=None if self.corner is None else self.corner[1],
         )
 
     def health_state(self) -> ServiceState:

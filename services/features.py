@@ -3,7 +3,8 @@
 Stands in for sensor + segmenter: at the measurement rate (the scenario's, 15 Hz) it reads the
 touch world's ground truth at the sensor pose that the joint states give (extrapolated to the
 capture instant), and corrupts it as a line extractor would (shared/sim/measurement_sim.py: line
-offset and rotation, depth noise, the scenario's latency and dropped frames). It publishes on the
+offset and rotation, depth errors, by default NNaLF's as measured on rendered frames, worse near a
+sharp corner of the contour; the scenario's latency and dropped frames). It publishes on the
 segmenter's message type, so the estimator cannot tell; the graph wires the estimator to it.
 
 Input: ``joint_state`` (JointState, bridge/joint_state). Output: ``measurement``
@@ -13,7 +14,7 @@ Input: ``joint_state`` (JointState, bridge/joint_state). Output: ``measurement``
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 
@@ -22,7 +23,8 @@ from shared.kinematics import Gen3Kinematics
 from shared.messages import ContourMeasurement, JointState, ServiceState
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output
-from shared.sim.measurement_sim import FeatureSensorSim
+from shared.sim.corner_sim import measure_corner
+from shared.sim.measurement_sim import FeatureSensorSim, corner_arcs, nearest_corner
 from shared.sim.scenarios import MeasurementConfig
 from shared.sim.touch_world import TouchReading, TouchWorld
 from shared.tactile_model import TactileModel
@@ -32,7 +34,13 @@ if TYPE_CHECKING:
 
 
 class FeaturesConfig(NodeConfig):
-    """The measurement model is the scenario's ``[measurement]`` table; the rate is its rate."""
+    """The measurement model is the scenario's ``[measurement]`` table; the rate is its rate.
+
+    ``measurement_model`` overrides the table's ``model``: "measured" (NNaLF's measured errors,
+    the default) or "white" (the paper's Table I noise).
+    """
+
+    measurement_model: Literal["measured", "white"] | None = None
 
 
 class FeaturesNode(Node):
@@ -51,17 +59,30 @@ class FeaturesNode(Node):
         kinematics: Gen3Kinematics,
     ) -> None:
         super().__init__(config.rate_hz or measurement.rate_hz, config.inputs)
+        if config.measurement_model is not None:
+            measurement = measurement.model_copy(update={"model": config.measurement_model})
         self.world = world
         self.model = world.model
         self.sensor = FeatureSensorSim(measurement, world.model, rng)
+        # The measured model's errors depend on how far the nearest sharp corner is (ground truth).
+        self.corners = corner_arcs(world.contour)
+        # The corner feature's noise draws from a stream of its own (spawned, so the line noise's
+        # stream is as it was without corners).
+        self.corner_rng = rng.spawn(1)[0]
         self.kinematics = kinematics
         self.joint_state: JointState | None = None
         self.reading: TouchReading | None = None
-        # What the EKF assumes of a line extractor, at the simulated noise: the covariance it reports.
+        # What the EKF assumes of a line extractor, at the simulated noise: the covariance it reports
+        # (the measured model's spread away from corners, bias included).
+        offset_px, orientation_rad, depth_m = (
+            (measurement.position_noise_px, measurement.orientation_noise_rad, measurement.depth_noise_m)
+            if self.sensor.errors is None
+            else self.sensor.errors.model.covariance_std()
+        )
         self.noise = EKFConfig(
-            meas_std_offset_px=measurement.position_noise_px,
-            meas_std_orientation_rad=measurement.orientation_noise_rad,
-            meas_std_z_m=max(measurement.depth_noise_m, 1e-9),
+            meas_std_offset_px=max(offset_px, 1e-3),
+            meas_std_orientation_rad=max(orientation_rad, 1e-6),
+            meas_std_z_m=max(depth_m, 1e-9),
         )
         self.frames = 0
         self.dropped = 0
@@ -78,7 +99,11 @@ class FeaturesNode(Node):
         q = js.q + js.q_dot * ((now_ns - js.header.stamp_ns) / 1e9)
         self.reading = self.world.sense(self.kinematics.sensor_pose(q), self.reading)
         t = self.seconds(now_ns)
-        m = self.sensor.capture(t, self.reading)
+        # Near a corner the errors are the segmenter's there (measured with its corner step:
+        # the corner's edges where the depth map shows one, NNaLF's line elsewhere).
+        near = nearest_corner(self.reading.arc, self.corners, self.world.contour)
+        m = self.sensor.capture(t, self.reading, near)
+        corner = measure_corner(self.reading.corner, self.corner_rng)  # the same frame's corner
         self.frames += 1
         if m is None:
             self.dropped += 1
@@ -100,6 +125,8 @@ class FeaturesNode(Node):
             xi=xi,
             covariance=covariance,
             method="simulated",
+            corner=corner,
+            extrapolated=bool(m.contact and self.reading.extrapolated),
         )
         return [Emit("measurement", message, delay_s=m.available_time - t)]
 
@@ -107,7 +134,12 @@ class FeaturesNode(Node):
         return ServiceState.READY if self.joint_state is not None else ServiceState.STARTING
 
     def health_details(self) -> dict[str, float | int | str | bool | None]:
-        return {"frames": self.frames, "dropped": self.dropped}
+        return {
+            "frames": self.frames,
+            "dropped": self.dropped,
+            "missed": self.sensor.misses,
+            "model": self.sensor.config.model,
+        }
 
 
 def build(graph: GraphConfig, model: TactileModel | None = None) -> FeaturesNode:

@@ -7,7 +7,8 @@ tactile points s1, s2 on the image columns with their depth Z and the features x
 publishes them stamped with the frame's capture time, with the covariance of (s1, s2) the
 extractor's noise model gives (the paper's Table I NNaLF figures by default, the EKF's line model:
 ``EKFConfig.measurement_covariance``) and the time the frame took. No contour: ``contact`` False,
-NaN arrays.
+NaN arrays. Where the depth map shows a corner of the contour, the measurement carries it, and
+s1, s2 come from the corner's edges (docs/design.md, "Curves and corners").
 
 Depth: the frame's own when it has one (the simulated sensor's); otherwise reconstructed from the
 RGB against a no-contact ``background`` image with the shipped colour-to-gradient model
@@ -39,7 +40,7 @@ from shared.estimator import EKFConfig
 from shared.messages import ContourMeasurement, Header, ServiceState, TactileFrame
 from shared.perception.depth_from_rgb import ColourGradientModel, depth_from_rgb
 from shared.perception.extractors import Extractor, make_extractor, normalise_depth
-from shared.perception.lines import line_to_features
+from shared.perception.lines import features_with_corner, line_to_features
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output
 from shared.tactile_model import TactileModel
@@ -62,6 +63,9 @@ class SegmenterConfig(NodeConfig):
     position_noise_px: float = Field(10.4, gt=0.0)
     orientation_noise_rad: float = Field(0.034, gt=0.0)
     depth_noise_m: float = Field(5e-5, gt=0.0)
+    # Measure the contour's corners in the depth map, and at one take s1, s2 from its edges
+    # (docs/design.md, "Curves and corners"); false: the extractor's line alone, as the paper.
+    corners: bool = True
 
     @model_validator(mode="after")
     def _nnalf_only(self) -> SegmenterConfig:
@@ -142,9 +146,11 @@ class SegmenterNode(Node):
             return []
         start = time.perf_counter()
         try:
-            found = self._features(frame.rgb, self._depth(frame))
+            depth = self._depth(frame)
+            found = self._features(frame.rgb, depth)
+            corner, found, extrapolated = self._corner(depth, found)
             elapsed = time.perf_counter() - start
-            measurement = self._measurement(frame.header, found, elapsed)
+            measurement = self._measurement(frame.header, found, elapsed, corner, extrapolated)
         except Exception as error:  # any extractor failure: this frame has no measurement, the next may
             self.failures += 1
             problem = f"{type(error).__name__}: {error}"
@@ -171,7 +177,23 @@ class SegmenterNode(Node):
         line = self.extractor.extract(normalise_depth(depth_m, self.model.intrinsics.z_rest))
         return None if line is None else line_to_features(line, depth_m, self.model)
 
-    def _measurement(self, frame: Header, found: Features | None, elapsed_s: float) -> ContourMeasurement:
+    def _corner(
+        self, depth_m: np.ndarray, found: Features | None
+    ) -> tuple[np.ndarray | None, Features | None, bool]:
+        """The corner in view and the features at it (``features_with_corner``); the extractor's
+        alone with ``corners = false``."""
+        if not self.config.corners:
+            return None, found, False
+        return features_with_corner(depth_m, found, self.model)
+
+    def _measurement(
+        self,
+        frame: Header,
+        found: Features | None,
+        elapsed_s: float,
+        corner: np.ndarray | None = None,
+        extrapolated: bool = False,
+    ) -> ContourMeasurement:
         header = Header(stamp_ns=frame.stamp_ns, frame_id=frame.frame_id or "gelsight")
         if found is None:
             nan3 = np.full(3, np.nan)
@@ -190,6 +212,8 @@ class SegmenterNode(Node):
             covariance=covariance,
             processing_time_s=min(elapsed_s, 60.0),
             method=self.config.method,
+            corner=corner,
+            extrapolated=extrapolated and found is not None,
         )
 
     def health_state(self) -> ServiceState:

@@ -65,6 +65,8 @@ REASON_FUTURE = "future"
 REASON_NOT_FINITE = "not_finite"
 REASON_INVALID = "invalid"
 REASON_REACQUIRED = "reacquired"  # consecutive outliers: the filter restarted from the measurement
+# Consecutive outliers that disagree with each other: no re-acquisition (counted besides the outlier).
+REASON_DISCORDANT = "discordant"
 REASONS = (
     REASON_ACCEPTED,
     REASON_OUTLIER,
@@ -73,6 +75,7 @@ REASONS = (
     REASON_NOT_FINITE,
     REASON_INVALID,
     REASON_REACQUIRED,
+    REASON_DISCORDANT,
 )
 
 
@@ -220,6 +223,11 @@ class EKFConfig:
     # good: after this many consecutive outliers it restarts from the measurement instead.
     max_consecutive_outliers: int = 2
 
+    # The prediction (RK4 step, Jacobians and covariance) as one compiled C function
+    # (shared/estimator_codegen.py: ~30 us against ~450 us a step) where a C compiler is found;
+    # the interpreted CasADi and numpy step otherwise, or with False.
+    codegen: bool = True
+
     def __post_init__(self) -> None:
         _check_non_negative("point_noise_density", self.point_noise_density, 3)
         _check_non_negative("feature_noise_density", self.feature_noise_density, 4)
@@ -347,11 +355,18 @@ class FeatureEKF:
         x_next, A, A_curvature, B = model.rk4_curved_jacobians_fn(x[:N_STATES], x[CURVATURE_INDEX], nu, dt)
         _, dE_ds = self._features_fn(x[0:6])
         self._step_fn = ca.Function("ekf_step", [x, nu, dt], [x_next, A, A_curvature, B, dE_ds])
+        if config.codegen:
+            from shared.estimator_codegen import compiled_propagate  # here: it imports this module
+
+            fast = compiled_propagate(self)
+            if fast is not None:
+                self._propagate = fast  # type: ignore[method-assign]
 
         self._history = _History()
         self._counts = dict.fromkeys(REASONS, 0)
         self._last_update_capture_time: float | None = None
         self._consecutive_outliers = 0
+        self._outlier_streak: list[_Measurement] = []  # the consecutive outliers, newest last
 
     # --- state access -----------------------------------------------------------------------------
 
@@ -433,6 +448,8 @@ class FeatureEKF:
         self._pin(x, P)
         self._history = _History(checkpoints=[_Checkpoint(t, x, P)])
         self._last_update_capture_time = t
+        self._consecutive_outliers = 0
+        self._outlier_streak = []
 
     def predict(self, t: float, nu: np.ndarray) -> None:
         """Propagate from ``self.t`` to ``t`` with the twist ``nu`` (6,) held over the interval.
@@ -491,23 +508,34 @@ class FeatureEKF:
         y_columns = self._on_columns(y)
         if y_columns is None:
             return self._reject(REASON_INVALID, capture_time, lag)
-        if self.config.delayed_update:
-            result = self._update_at_capture_time(_Measurement(capture_time, y_columns), lag)
-        else:
-            result = self._update_now(_Measurement(capture_time, y_columns), lag)
+        measurement = _Measurement(capture_time, y_columns)
+        result = self._apply(measurement, lag)
         if result.reason != REASON_OUTLIER:
             self._consecutive_outliers = 0
+            self._outlier_streak = []
             return result
         self._consecutive_outliers += 1
-        if self._consecutive_outliers < self.config.max_consecutive_outliers:
+        n = self.config.max_consecutive_outliers
+        self._outlier_streak = [*self._outlier_streak, measurement][-n:]
+        if self._consecutive_outliers < n:
             return result
-        return self._reacquire(capture_time, y_columns, lag, result)
+        return self._reacquire(lag, result)
 
-    def _reacquire(
-        self, capture_time: float, y: np.ndarray, lag: float, outlier: UpdateResult
-    ) -> UpdateResult:
-        """Restart from the measurement at its capture time and replay the stored twists to now."""
+    def _apply(self, measurement: _Measurement, lag: float) -> UpdateResult:
+        if self.config.delayed_update:
+            return self._update_at_capture_time(measurement, lag)
+        return self._update_now(measurement, lag)
+
+    def _reacquire(self, lag: float, outlier: UpdateResult) -> UpdateResult:
+        """Restart from the oldest of the last outliers at its capture time, replay the stored
+        twists to now and apply the other outliers, if every one passes the restarted filter's
+        gate: they then agree on where the contour is (it moved: a corner, a push). Otherwise they
+        disagree (a distractor line, a jump) and the filter stays as it was."""
         history = self._history
+        saved = (history, dict(self._counts), self._last_update_capture_time)
+        streak = self._outlier_streak
+        seed = streak[0]
+        capture_time = seed.capture_time
         t_now = history.checkpoints[-1].t
         replay = [seg for seg in history.segments if seg.t1 > capture_time + _TIME_EPS]
         if not self.config.delayed_update:
@@ -518,16 +546,25 @@ class FeatureEKF:
             latest.x[CURVATURE_INDEX],
             latest.P[CURVATURE_INDEX, CURVATURE_INDEX] + self._curvature_var0,
         )
-        self.initialize(capture_time, y, curvature)
+        self.initialize(capture_time, seed.y, curvature)
         for seg in replay:
             self.predict(seg.t1, seg.nu)
         if self.t < t_now - _TIME_EPS:  # the capture time lay inside the newest segment only
             self.predict(t_now, replay[-1].nu if replay else np.zeros(N_INPUTS))
+        agree = all(self._apply(m, lag).accepted for m in streak[1:])
+        self._counts = saved[1]
+        if not agree:
+            self._history, self._last_update_capture_time = saved[0], saved[2]
+            self._outlier_streak = streak[1:]  # the next outlier tries again from the next oldest
+            self._consecutive_outliers = len(self._outlier_streak)
+            self._counts[REASON_DISCORDANT] += 1
+            return outlier
         self._consecutive_outliers = 0
+        self._outlier_streak = []
         self._counts[REASON_OUTLIER] -= 1  # counted as a re-acquisition instead
         self._counts[REASON_REACQUIRED] += 1
         return UpdateResult(
-            True, REASON_REACQUIRED, capture_time, lag, outlier.innovation, outlier.nis, len(replay)
+            True, REASON_REACQUIRED, outlier.capture_time, lag, outlier.innovation, outlier.nis, len(replay)
         )
 
     # --- the two update modes -----------------------------------------------------------------------

@@ -180,6 +180,14 @@ class ContourMeasurement(Message):
     covariance: Array("float64", 6, 6)
     processing_time_s: float = Field(0.0, ge=0.0, le=60.0)
     method: str = Field("", max_length=32)
+    # A corner of the contour in the image (docs/design.md, "Curves and corners"): (u [px], v [px],
+    # Z [m] of the vertex, turn [rad] from the incoming to the outgoing edge, heading [rad] of the
+    # outgoing edge away from the vertex; angles from +u toward +v). None: no corner seen (and in
+    # every recording made before corners were measured).
+    corner: Array("float64", 5, finite=True) | None = None
+    # Whether one of s1, s2 lies on the other's edge extended past the corner (its column crosses
+    # no contour there).
+    extrapolated: bool = False
 
     @model_validator(mode="after")
     def _check(self) -> ContourMeasurement:
@@ -192,7 +200,17 @@ class ContourMeasurement(Message):
             if max(np.abs(self.s1[:2]).max(), np.abs(self.s2[:2]).max()) > 1e4:
                 raise ValueError("pixel coordinates out of range")
             _symmetric("covariance", self.covariance)
+        _check_corner(self.corner)
         return self
+
+
+def _check_corner(corner: np.ndarray | None) -> None:
+    if corner is None:
+        return
+    if not (corner[2] > 0.0 and max(abs(corner[0]), abs(corner[1])) <= 1e4):
+        raise ValueError("corner: its depth must be positive and its pixel in range")
+    if max(abs(corner[3]), abs(corner[4])) > math.pi + 1e-9:
+        raise ValueError("corner: its turn and heading must lie in [-pi, pi]")
 
 
 class FeatureEstimate(Message):
@@ -213,6 +231,17 @@ class FeatureEstimate(Message):
     # 11th state (0 and 0 from a filter without it, as the paper's).
     curvature: float = 0.0
     curvature_var: float = 0.0
+    # The newest measurement's corner (ContourMeasurement.corner) and that frame's capture stamp:
+    # None when the newest frame shows none (and in recordings made before corners).
+    corner: Array("float64", 5, finite=True) | None = None
+    corner_stamp_ns: int | None = Field(None, ge=0, le=MAX_STAMP_NS)
+
+    @model_validator(mode="after")
+    def _check(self) -> FeatureEstimate:
+        _check_corner(self.corner)
+        if (self.corner is None) != (self.corner_stamp_ns is None):
+            raise ValueError("a corner needs its capture stamp, and only a corner has one")
+        return self
 
 
 class ControlStatusName(enum.StrEnum):

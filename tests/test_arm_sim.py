@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from shared.kinematics import N_JOINTS, Gen3Kinematics, rotation_vector
+from shared.kinematics import N_JOINTS, Gen3Kinematics, Gen3Parameters, rotation_vector
 from shared.sim.arm_sim import ArmSimConfig, Push, SimulatedArm
 
 HOME = np.deg2rad([0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0])
@@ -194,3 +194,39 @@ def test_bad_inputs_raise(kin: Gen3Kinematics, q_contour: np.ndarray) -> None:
         Push(start_s=0.0, duration_s=-1.0, velocity=(0.0, 0.0, 0.0))
     with pytest.raises(ValueError):
         Push(start_s=0.0, duration_s=1.0, velocity=(0.0, math.nan, 0.0))
+
+
+def _twin_runs(
+    kin: Gen3Kinematics, q0: np.ndarray, config: ArmSimConfig
+) -> tuple[SimulatedArm, SimulatedArm]:
+    """The same commands to the compiled arm and to the numpy one, both returned at the end."""
+    arms = (SimulatedArm(kin, q0, config), SimulatedArm(kin, q0, config, compiled=False))
+    if not arms[0].compiled:
+        pytest.skip("no C compiler: the compiled arm step is off")
+    assert not arms[1].compiled
+    rng = np.random.default_rng(3)
+    for k in range(1, 31):
+        twist = rng.normal(0.0, [0.02, 0.02, 0.01, 0.1, 0.1, 0.3])
+        for arm in arms:
+            arm.command_twist(twist)
+            arm.step(0.0173 * k)  # not a multiple of the internal period: short last steps too
+        np.testing.assert_allclose(arms[0].q, arms[1].q, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(arms[0].q_dot, arms[1].q_dot, rtol=0.0, atol=1e-10)
+    return arms
+
+
+def test_compiled_step_matches_numpy_with_a_push(kin: Gen3Kinematics, q_contour: np.ndarray) -> None:
+    push = Push(start_s=0.1, duration_s=0.2, velocity=(0.0, 0.02, -0.01))
+    _twin_runs(kin, q_contour, ArmSimConfig(rate_hz=250.0, pushes=(push,)))
+
+
+def test_compiled_step_matches_numpy_at_the_limits_and_another_mounting(q_contour: np.ndarray) -> None:
+    tool = np.eye(4)
+    tool[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # turned 90 degrees about z
+    tool[:3, 3] = (0.01, -0.02, 0.08)
+    kin = Gen3Kinematics(Gen3Parameters(flange_to_sensor=tuple(map(tuple, tool.tolist()))))
+    q0 = q_contour.copy()
+    q0[1] = kin.params.upper[1] - 1e-3  # a joint next to its limit
+    compiled, reference = _twin_runs(kin, q0, ArmSimConfig(damping=1e-2))
+    assert compiled.kinematics.params.flange_to_sensor != Gen3Parameters().flange_to_sensor
+    np.testing.assert_allclose(compiled.sensor_pose(), reference.sensor_pose(), atol=1e-12)

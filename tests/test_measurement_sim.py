@@ -34,7 +34,8 @@ def collect(sim: FeatureSensorSim, reading: TouchReading, n: int = N) -> list[Fe
 
 @pytest.mark.parametrize("beta", [0.0, 0.4])
 def test_noise_statistics(model: TactileModel, beta: float) -> None:
-    cfg = MeasurementConfig(drop_probability=0.0)
+    # The paper's white noise (the measured model's statistics: tests/test_measurement_model.py).
+    cfg = MeasurementConfig(model="white", drop_probability=0.0)
     reading = reading_for(model, np.array([0.0005, beta, 0.02, 0.0195]))
     sim = FeatureSensorSim(cfg, model, np.random.default_rng(4))
     y = np.array([m.y for m in collect(sim, reading)])  # type: ignore[union-attr]
@@ -58,7 +59,11 @@ def test_noise_statistics(model: TactileModel, beta: float) -> None:
 
 def test_noiseless_measurement_is_the_truth(model: TactileModel) -> None:
     cfg = MeasurementConfig(
-        position_noise_px=0.0, orientation_noise_rad=0.0, depth_noise_m=0.0, drop_probability=0.0
+        model="white",
+        position_noise_px=0.0,
+        orientation_noise_rad=0.0,
+        depth_noise_m=0.0,
+        drop_probability=0.0,
     )
     reading = reading_for(model, np.array([-0.001, -0.3, 0.0, 0.0201]))
     m = FeatureSensorSim(cfg, model, np.random.default_rng(0)).capture(1.0, reading)

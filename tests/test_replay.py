@@ -386,7 +386,9 @@ def test_rerun_of_the_estimator_alone_takes_the_recorded_measurements(
     ]
     assert main(argv) == 0
     diff = read_diff(changed / "diff.csv")
-    assert float(diff[("estimator/estimate", "xi_delta")]["median"]) > 1e-6  # m
+    # 100 times the same filter's bound above. (It was 1e-6 under the paper's white noise, a depth
+    # error of 0.05 mm; NNaLF's measured depth errors are about 1 micrometre: the filters differ less.)
+    assert float(diff[("estimator/estimate", "xi_delta")]["median"]) > 1e-7  # m
 
 
 def _metadata(path: Path) -> dict[str, str]:

@@ -13,13 +13,21 @@ from services.tools.run import run_trial, trial_graph
 BAND = (0.0182, 0.022)
 
 
-def test_decoupled_follows_the_straight_edge() -> None:
+@pytest.mark.parametrize("measurement_model", ["white", "measured"])
+def test_decoupled_follows_the_straight_edge(measurement_model: str) -> None:
     g = trial_graph(load_graph(FEATURE_GRAPH), "straight-edge", "decoupled", trial=1, seed=0, vmax=None)
+    g = g.model_validate({**g.model_dump(mode="json"), "features": {"measurement_model": measurement_model}})
     result = run_trial(g)
     m = result.metrics
     assert result.end_reason == "completed" and m.completed and not m.contact_lost
     assert BAND[0] <= m.delta_range_m[0] and m.delta_range_m[1] <= BAND[1]
-    assert m.settling_time_s is not None and m.settling_time_s < 5.0
+    assert m.settling_time_s is not None
+    if measurement_model == "white":
+        assert m.settling_time_s < 5.0
+    # With NNaLF's measured errors a held jump of the line's angle (0.06 rad typical, several
+    # frames) passes the gate now and then and briefly turns the sensor: "settled", staying within
+    # tolerance to the end, comes late, but beta stays within the paper's RMSE.
+    assert m.rmse["beta"] < 0.046
     assert m.mean_forward_speed > 0.8 * 0.005
     assert m.rmse["r"] < 1e-3
 

@@ -26,7 +26,9 @@ SHIPPED = [
     "banana",
     "corner",
     "hexagon",
+    "l-shape",
     "plate",
+    "rectangle",
     "s-shape",
     "seam",
     "shoe-last",
@@ -45,6 +47,8 @@ SPEEDS = {
     "plate": 0.005,
     "zipper": 0.002,
     "seam": 0.002,
+    "rectangle": 0.005,
+    "l-shape": 0.005,
 }
 XI_D = np.array([0.0, 0.0, 0.0, 0.020])
 

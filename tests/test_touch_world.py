@@ -404,8 +404,12 @@ def test_hexagon_corner_keeps_contact_on_the_chord(model: TactileModel) -> None:
     for yaw in np.linspace(math.pi / 18, math.pi / 3 - math.pi / 18, 5):
         reading = w.sense(down_pose(above, yaw=yaw))
         assert reading.contact
-    # Aligned with either edge, the other one leaves the image before reaching its column.
-    assert not w.sense(down_pose(above, yaw=0.0)).contact
+    # Aligned with either edge, the other one leaves the image before reaching its column: that
+    # column's point is the edge's own, extended past the corner (docs/design.md, "Curves and corners").
+    aligned = w.sense(down_pose(above, yaw=0.0))
+    assert aligned.contact and aligned.extrapolated and abs(aligned.xi[1]) < 1e-9
+    assert aligned.corner is not None and aligned.corner.turn_rad == pytest.approx(-math.pi / 3)
+    assert len(w.column_crossings(down_pose(above, yaw=0.0))[1]) == 0  # the column ahead: no crest
     T = down_pose(above, yaw=math.pi / 6)
     reading = w.sense(T)
     assert abs(reading.xi[1]) < 1e-9  # the chord is symmetric about the bisector ...

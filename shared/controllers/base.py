@@ -3,7 +3,10 @@
 A controller maps the 10-state estimate ``x = (s1, s2, xi)`` (from the EKF) to a twist of the
 sensor camera, expressed in C, once a control period. ``Controller.step`` never raises on bad
 numbers: a NaN, a wrong shape or a solver failure gives a zero twist and a status saying why.
-Building a controller with a bad configuration raises ``ValueError``.
+Building a controller with a bad configuration raises ``ValueError``. Corners are handled here,
+the same for every controller: ``step`` caps the forward speed before a sharp corner's vertex and
+turns the sensor in place at it (shared/controllers/corner.py; docs/design.md, "Curves and
+corners").
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from shared.controllers.corner import CornerConfig, CornerObservation, CornerTracker, turn_in_place_twist
 from shared.tactile_model import N_INPUTS, N_STATES, S1, S2, XI, TactileModel
 
 TWIST_NAMES = ("v_x", "v_y", "v_z", "w_x", "w_y", "w_z")
@@ -111,8 +115,18 @@ class ControllerConfig:
     bounds: TwistBounds = field(default_factory=TwistBounds)
     dt: float = 0.02  # control period [s] (50 Hz)
     feature_weights_W: tuple[float, ...] = tuple(1.0 / s**2 for s in SPEED_SCALES)  # noqa: N815
+    # Corners: slow down before one, turn in place at its vertex (shared/controllers/corner.py); a
+    # table of CornerConfig's fields in a config file.
+    corners: CornerConfig = field(default_factory=CornerConfig)
 
     def __post_init__(self) -> None:
+        if isinstance(self.corners, dict):
+            try:
+                object.__setattr__(self, "corners", CornerConfig(**self.corners))
+            except TypeError as error:
+                raise ValueError(f"corners: {error}") from None
+        if not isinstance(self.corners, CornerConfig):
+            raise ValueError(f"corners must be a CornerConfig, got {type(self.corners).__name__}")
         object.__setattr__(self, "xi_desired", _floats("xi_desired", self.xi_desired, 4))
         object.__setattr__(
             self, "feature_weights_W", _floats("feature_weights_W", self.feature_weights_W, 4, positive=True)
@@ -178,6 +192,19 @@ def weighted_pseudo_inverse(
     return D @ np.linalg.pinv(F @ J @ D, rcond=rcond) @ F
 
 
+def _usable_corner(corner: object) -> CornerObservation | None:
+    """The corner observation if its numbers are usable (never raises: step does not)."""
+    if not isinstance(corner, CornerObservation):
+        return None
+    try:
+        values = np.asarray(corner.values, dtype=float)
+        ok = values.shape == (5,) and bool(np.all(np.isfinite(values))) and values[2] > 0
+        ok = ok and math.isfinite(float(corner.capture_t))
+    except (TypeError, ValueError):
+        return None
+    return corner if ok else None
+
+
 def valid_state(x: object) -> np.ndarray | None:
     """x as a float array if it is a usable 10-state estimate, else None (never raises)."""
     try:
@@ -223,6 +250,9 @@ class Controller(abc.ABC):
         self.config = config
         self._last_twist = np.zeros(N_INPUTS)
         self._last_t: float | None = None
+        k = model.intrinsics
+        self._corners = CornerTracker(k.f, k.cx, k.cy, self.config.corners.max_age_s)
+        self.turning = False  # turning in place at a corner's vertex
 
     @property
     def last_twist(self) -> np.ndarray:
@@ -233,6 +263,8 @@ class Controller(abc.ABC):
         """Forget everything carried between steps (warm starts, the previous twist)."""
         self._last_twist = np.zeros(N_INPUTS)
         self._last_t = None
+        self._corners.reset()
+        self.turning = False
 
     def note_applied(self, twist: np.ndarray) -> None:
         """The twist the arm actually got since the last step (the bridge's, after its own clamp
@@ -247,10 +279,24 @@ class Controller(abc.ABC):
             self._last_t = last_t  # the step timing is still right
             self._last_twist = applied.copy()
 
-    def step(self, t: float, x: np.ndarray, curvature: float | None = None) -> ControlOutput:
+    def _forget_memory(self) -> None:
+        """Drop what the law carried between steps (after a turn in place it is stale), keeping
+        the step timing, the previous twist and the tracked corner."""
+        last_t, last_twist, turning, corners = self._last_t, self._last_twist, self.turning, self._corners
+        self._corners = CornerTracker(1.0, 0.0, 0.0, 1.0)  # reset() clears this one, not the real one
+        self.reset()
+        self._last_t, self._last_twist, self.turning, self._corners = last_t, last_twist, turning, corners
+
+    def step(
+        self,
+        t: float,
+        x: np.ndarray,
+        curvature: float | None = None,
+        corner: CornerObservation | None = None,
+    ) -> ControlOutput:
         """One control step at time t [s] from the state estimate x = (s1, s2, xi) and, where the
         estimator has one, the contour's curvature under the sensor [1/m] (a controller that
-        predicts uses it; None: it has none)."""
+        predicts uses it; None: it has none) and the newest measured corner (None: none seen)."""
         start = time.perf_counter()
         state = valid_state(x)
         try:
@@ -268,6 +314,28 @@ class Controller(abc.ABC):
         v_xd = desired_forward_speed(state[XI], self.config)
         if curvature is not None and not math.isfinite(curvature):
             return self._finish(None, ControlStatus.INVALID_INPUT, start, v_xd, None)
+        cc = self.config.corners
+        if cc.enabled:
+            tracked = self._corners.update(t, _usable_corner(corner), self._last_twist)
+            sharp = (
+                tracked is not None
+                and abs(tracked.turn) >= cc.min_turn_rad
+                and abs(tracked.heading) >= cc.turned_rad
+                and not tracked.done
+            )
+            if tracked is not None and (self.turning or sharp):
+                if self.turning or tracked.X <= cc.turn_distance_m:
+                    self.turning = abs(tracked.heading) >= cc.exit_rad
+                    if self.turning:
+                        twist = turn_in_place_twist(tracked, cc, self.config.xi_desired)
+                        return self._finish(twist, ControlStatus.OK, start, 0.0, None)
+                    self._corners.mark_done()
+                    self._forget_memory()  # turned: the law resumes on the outgoing edge
+                else:  # approaching: arrive at the vertex slowly
+                    v_xd = min(v_xd, max(cc.creep_mps, cc.approach_gain * tracked.X))
+            elif self.turning:  # the corner was lost from view while turning
+                self.turning = False
+                self._forget_memory()
         try:
             twist, predicted = self._control(t, state, v_xd, curvature)
         except (ControllerError, RuntimeError, np.linalg.LinAlgError, FloatingPointError):

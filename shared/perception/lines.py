@@ -401,3 +401,218 @@ def table_one(scores: Sequence[FrameScore]) -> dict[str, float | int | None]:
         "missed": len(disc) - len(found),
         "false_detections": sum(1 for sc in scores if not sc.has_contour and sc.detected),
     }
+
+
+# --- corners (docs/design.md, "Curves and corners") ---------------------------------------------
+
+CORNER_MIN_TURN_RAD = 0.3  # [rad] a smaller change of direction is no corner (the touch world's too)
+CORNER_MIN_OFFSET_PX = 5.0  # [px] the crest must leave its end-to-end chord by this much
+CORNER_MIN_ARM_PX = 12.0  # [px] each edge must show this much of itself
+CORNER_BORDER_PX = 10.0  # [px] the vertex lies at least this far inside the image
+# [px] ... and lie this close to its line (the median of its crest pixels): a corner's arms 0.2 to
+# 1.4 px on rendered frames at delta 19 to 21 mm, the halves of the 3 cm radius arcs of `s-shape`
+# 1.7 to 2.3 px.
+CORNER_MAX_BOW_PX = 1.55
+CREST_PRESS_M = 0.3e-3  # [m] a crest pixel is pressed at least this far below the gel's rest
+CREST_RISE_M = 0.05e-3  # [m] ... and the depth rises by this much within the window across it
+CREST_BLUR_PX = 3.0  # [px] the depth map is smoothed by this much first
+CREST_SEARCH_PX = 9  # [px] the window (along a row or a column) a crest pixel is the minimum of
+
+
+def crest_pixels(depth_m: np.ndarray, z_rest: float) -> np.ndarray:
+    """Pixels (N, 2) [u, v] on the crest of the pressed stripes: the depth's minimum along a row
+    or a column window across which it varies (a stripe's bottom line, in any direction)."""
+    import cv2  # OpenCV only where a depth map is searched for corners
+
+    d = np.where(np.isfinite(depth_m), depth_m, z_rest).astype(np.float32)
+    d = cv2.GaussianBlur(d, (0, 0), CREST_BLUR_PX)  # a flat contact's bottom gets one middle line
+    pressed = d < z_rest - CREST_PRESS_M
+    crest = np.zeros(d.shape, dtype=bool)
+    for shape in ((1, CREST_SEARCH_PX), (CREST_SEARCH_PX, 1)):
+        kernel = np.ones(shape, np.uint8)
+        low = cv2.erode(d, kernel, borderType=cv2.BORDER_REPLICATE)
+        high = cv2.dilate(d, kernel, borderType=cv2.BORDER_REPLICATE)
+        crest |= (d <= low + 1e-7) & (high - d > CREST_RISE_M)
+    v, u = np.nonzero(crest & pressed)
+    return np.stack([u, v], axis=1).astype(float)
+
+
+def _wrap_turn(a: float) -> float:
+    a = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if a <= -math.pi + 1e-15 else a
+
+
+@dataclass(frozen=True, eq=False)
+class ImageCorner:
+    """A corner of the contour in the image: the vertex [u, v] [px] and its depth [m], the unit
+    rays from it along the incoming and the outgoing edge (2, 2) [px], the turn and the outgoing
+    heading [rad] (angles from +u toward +v)."""
+
+    vertex_px: np.ndarray
+    depth_m: float
+    rays: np.ndarray
+    turn_rad: float
+    heading_rad: float
+
+    def as_array(self) -> np.ndarray:
+        """(u, v, Z, turn, heading): ``ContourMeasurement.corner``."""
+        return np.array([*self.vertex_px, self.depth_m, self.turn_rad, self.heading_rad])
+
+
+def find_corner(depth_m: np.ndarray, model: TactileModel) -> ImageCorner | None:
+    """The contour's corner in a depth map [m], or None without one.
+
+    The crest pixels (:func:`crest_pixels`) are split at the one farthest from the chord between
+    their two ends (one step of Douglas-Peucker); each part gets a total-least-squares line, and
+    their intersection is the vertex; each arm must be straight (a curve split in two is no
+    corner). The outgoing edge is the one pointing more along +u (ahead),
+    the touch world's rule; the turn is from the incoming edge's direction of travel to it. None
+    when the crest barely leaves its chord, an edge shows too little of itself, the turn is below
+    ``CORNER_MIN_TURN_RAD``, or the vertex falls outside the image.
+    """
+    k = model.intrinsics
+    depth = np.asarray(depth_m)
+    if depth.shape != (k.height, k.width):
+        raise ValueError(f"depth_m must have shape ({k.height}, {k.width}), got {depth.shape}")
+    pts = crest_pixels(depth, k.z_rest)
+    if len(pts) < 2 * CORNER_MIN_ARM_PX:
+        return None
+    # The crest's two ends: the pixel farthest from the mean, and the one farthest from that.
+    a = pts[np.argmax(np.linalg.norm(pts - pts.mean(axis=0), axis=1))]
+    b = pts[np.argmax(np.linalg.norm(pts - a, axis=1))]
+    ab = b - a
+    n_ab = float(np.linalg.norm(ab))
+    if n_ab < 2 * CORNER_MIN_ARM_PX:
+        return None
+    offset = np.abs((pts - a) @ (np.array([-ab[1], ab[0]]) / n_ab))
+    if offset.max() < CORNER_MIN_OFFSET_PX:
+        return None
+    c = pts[int(np.argmax(offset))]
+
+    def seg_distance(p: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
+        d = s1 - s0
+        t = np.clip(((p - s0) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
+        return np.linalg.norm(p - (s0 + t[:, None] * d), axis=1)
+
+    to_a, to_b = seg_distance(pts, a, c), seg_distance(pts, c, b)
+    near_vertex = np.linalg.norm(pts - c, axis=1) < 6.0  # the gel rounds the vertex: fit the arms
+    arms = []
+    for mine, other, end in ((to_a, to_b, a), (to_b, to_a, b)):
+        arm = pts[(mine <= other) & ~near_vertex]
+        if len(arm) < CORNER_MIN_ARM_PX:
+            return None
+        try:
+            line = fit_line_weighted(arm)
+        except ValueError:
+            return None
+        if line.length_px < CORNER_MIN_ARM_PX:
+            return None
+        # A corner's arms are straight; a curve split in two is not (its halves bow off their lines).
+        if float(np.median(line.distance_px(arm))) > CORNER_MAX_BOW_PX:
+            return None
+        arms.append((line, end))
+    (l1, e1), (l2, e2) = arms
+    d1, d2 = l1.direction, l2.direction
+    det = float(d2[0] * d1[1] - d1[0] * d2[1])
+    if abs(det) < 1e-6:
+        return None
+    rhs = l2.center_px - l1.center_px
+    t1 = float(d2[0] * rhs[1] - d2[1] * rhs[0]) / det
+    vertex = l1.center_px + t1 * d1
+    m = CORNER_BORDER_PX  # at the border an edge shows too little of itself to be measured
+    if not (m <= vertex[0] < k.width - m and m <= vertex[1] < k.height - m):
+        return None
+    rays = [d if (end - vertex) @ d >= 0.0 else -d for d, end in ((d1, e1), (d2, e2))]
+    angles = [math.atan2(r[1], r[0]) for r in rays]
+    out = 1 if math.cos(angles[1]) >= math.cos(angles[0]) else 0
+    heading = angles[out]
+    turn = _wrap_turn(heading - (angles[1 - out] + math.pi))
+    if abs(turn) < CORNER_MIN_TURN_RAD:
+        return None
+    z = crest_depth(depth, float(vertex[0]), float(vertex[1]), window_px=6)
+    if z is None or z <= 0.0:
+        return None
+    return ImageCorner(vertex, z, np.stack([rays[1 - out], rays[out]]), turn, heading)
+
+
+def corner_to_features(
+    corner: ImageCorner, depth_m: np.ndarray, model: TactileModel
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool] | None:
+    """(s1, s2, xi, extrapolated) at a corner, as the touch world defines them there.
+
+    Each column's point is its crossing with an edge (a ray from the vertex); a column that
+    crosses neither gets the other point's edge extended past the vertex, its depth extrapolated
+    linearly from that point's and the vertex's; when neither column crosses one, both get the
+    outgoing edge's line at the vertex's depth. An extended edge's row may lie outside the image.
+    None when a depth is missing or a line runs along a column.
+    """
+    k = model.intrinsics
+    V = corner.vertex_px
+    found: list[tuple[np.ndarray | None, int]] = []
+    for column, u in enumerate(k.columns):
+        best = None
+        # Behind the centre the incoming edge first, ahead the outgoing one.
+        for which in (0, 1) if column == 0 else (1, 0):
+            ray = corner.rays[which]
+            if abs(ray[0]) < 1e-9 or (u - V[0]) / ray[0] <= 0.0:
+                continue
+            v = V[1] + ray[1] * (u - V[0]) / ray[0]
+            if 0.0 <= v <= k.height - 1:
+                best = (v, which)
+                break
+        if best is None:
+            found.append((None, -1))
+            continue
+        z = crest_depth(depth_m, u, best[0])
+        if z is None or z >= k.z_rest - CREST_PRESS_M:  # not on a pressed crest: the arm is wrong
+            return None
+        found.append((np.array([u, best[0], z]), best[1]))
+    (p1, arm1), (p2, arm2) = found
+    if p1 is not None and p2 is not None:
+        return p1, p2, model.contour_features(p1, p2), False
+    reach = 5.0 * k.height  # an extended edge's row may leave the image (a steep edge mid-turn)
+
+    def on_line(u: float, ray: np.ndarray) -> float | None:
+        if abs(ray[0]) < 1e-9:
+            return None
+        v = float(V[1] + ray[1] * (u - V[0]) / ray[0])
+        return v if abs(v - k.cy) <= reach else None
+
+    if p1 is None and p2 is None:  # neither column crosses an edge: the outgoing edge's line
+        vs = [on_line(u, corner.rays[1]) for u in k.columns]
+        if vs[0] is None or vs[1] is None:
+            return None
+        p1, p2 = (np.array([u, v, corner.depth_m]) for u, v in zip(k.columns, vs, strict=True))
+    else:
+        seen, arm, missing = (p1, arm1, 1) if p2 is None else (p2, arm2, 0)
+        u = k.columns[missing]
+        v = on_line(u, corner.rays[arm])
+        if seen is None or v is None or abs(seen[0] - V[0]) < 1.0:
+            return None
+        z = seen[2] + (corner.depth_m - seen[2]) * (u - seen[0]) / (V[0] - seen[0])
+        if z <= 0.0:
+            return None
+        point = np.array([u, v, z])
+        p1, p2 = (seen, point) if missing == 1 else (point, seen)
+    return p1, p2, model.contour_features(p1, p2), True
+
+
+def features_with_corner(
+    depth_m: np.ndarray,
+    found: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    model: TactileModel,
+) -> tuple[np.ndarray | None, tuple[np.ndarray, np.ndarray, np.ndarray] | None, bool]:
+    """(corner, (s1, s2, xi), extrapolated): what the segmenter delivers for a frame whose
+    extractor found ``found``. Where the depth map shows a corner, each column's crossing with
+    one of its edges (a column that crosses none gets the other point's edge extended past the
+    vertex), as the touch world defines them, not the extractor's line fitted across both edges;
+    elsewhere the extractor's. The segmenter and the measurement of its errors
+    (``benchmarks/perception_errors.py``) share it."""
+    corner = find_corner(depth_m, model)
+    if corner is None:
+        return None, found, False
+    at_corner = corner_to_features(corner, depth_m, model)
+    if at_corner is None:
+        return corner.as_array(), found, False
+    s1, s2, xi, extrapolated = at_corner
+    return corner.as_array(), (s1, s2, xi), extrapolated

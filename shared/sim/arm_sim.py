@@ -5,6 +5,10 @@ turns it into joint velocities at its internal rate: damped least squares on J_C
 every internal step, plus any active push (an extra base-frame linear velocity of the sensor, e.g.
 someone shoving the arm), then a uniform scaling to the joint velocity limits and clamping at the
 joint position limits. No dynamics, no threads: the caller advances time explicitly with ``step``.
+
+Each internal step is one call into a compiled C function of the whole midpoint step
+(``shared/sim/arm_step.py``, ~5 us) where a C compiler is found, else the numpy code below
+(~170 us), which stays the reference; the two agree to rounding.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from shared.kinematics import (
     damped_least_squares,
     scale_to_velocity_limits,
 )
+from shared.sim.arm_step import ArmStep
 
 
 @dataclass(frozen=True)
@@ -69,7 +74,9 @@ class SimulatedArm:
         q0: np.ndarray,
         config: ArmSimConfig | None = None,
         t0: float = 0.0,
+        compiled: bool = True,
     ) -> None:
+        """``compiled``: integrate with the compiled step where there is one (False: numpy)."""
         self.kinematics = kinematics
         self.config = config = config or ArmSimConfig()
         q = check_joint_vector(q0, "q0").copy()
@@ -87,6 +94,17 @@ class SimulatedArm:
         self._push_windows = [(p.start_s, p.end_s, np.asarray(p.velocity, float)) for p in config.pushes]
         # Window edges, so that internal steps never straddle the start or end of a push.
         self._edges = sorted({e for p in config.pushes for e in (p.start_s, p.end_s)})
+        self._compiled = ArmStep.build(params, config.damping) if compiled else None
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the internal steps run the compiled midpoint step (settable: False for numpy,
+        as a benchmark compares the two; True where there is a compiled step)."""
+        return self._compiled is not None
+
+    @compiled.setter
+    def compiled(self, on: bool) -> None:
+        self._compiled = ArmStep.build(self.kinematics.params, self.config.damping) if on else None
 
     # --- state ----------------------------------------------------------------------------------
 
@@ -173,6 +191,10 @@ class SimulatedArm:
                     break
             h = t_next - t
             push = self._push_velocity(t + 0.5 * h)
+            if self._compiled is not None:
+                self._q, self._q_dot = self._compiled(self._q, self._twist, push, h)
+                t = t_next
+                continue
             q = self._q
             q_mid = np.clip(q + 0.5 * h * self._joint_velocity(q, push), lower, upper)
             q_dot = self._joint_velocity(q_mid, push)

@@ -55,9 +55,17 @@ class _Strict(BaseModel):
 
 
 class MeasurementConfig(_Strict):
-    """Simulated feature measurements, as the segmenter delivers them (paper, Table I: NNaLF)."""
+    """Simulated feature measurements, as the segmenter delivers them.
+
+    ``model``: "measured" (default), NNaLF's errors measured on rendered frames (biased,
+    correlated frame to frame, worse near corners, with misses and jumps: the fit in
+    ``error_model``, None for the shipped ``shared/sim/nnalf_errors.toml``); "white", the paper's
+    Table I figures as white noise (the three ``*_noise_*`` below, used by "white" only).
+    """
 
     rate_hz: float = Field(15.0, gt=0.0)  # the GelSight Mini's frame rate
+    model: Literal["measured", "white"] = "measured"
+    error_model: str | None = None  # a fitted model's TOML file (benchmarks/perception_errors.py)
     position_noise_px: float = Field(10.4, ge=0.0)  # std of the line's perpendicular offset [px]
     orientation_noise_rad: float = Field(0.034, ge=0.0)  # std of the line's orientation error [rad]
     depth_noise_m: float = Field(5e-5, ge=0.0)  # std of each point's depth Z [m]

@@ -16,6 +16,10 @@ Only the contour segments near the sensor are examined: the contour's segments a
 chunks of consecutive segments with bounding spheres, and a chunk is examined only when its sphere
 meets the sphere bounding the sensing volume (exact, no windowing heuristics).
 
+Corners (vertices where the crest turns by more than ``CORNER_MIN_TURN_RAD``) are reported as
+the image would show them (:class:`CornerReading`), and where one keeps a column from crossing the
+crest, that column's point is the other point's edge extended past the vertex.
+
 A reading's arc (progress along the contour) is the nearest contour point's, sought near the
 previous reading's arc when there is one, so that it runs on continuously through a self-crossing
 (a figure-8) instead of jumping to the other branch.
@@ -40,12 +44,17 @@ _DUPLICATE_TOL = 1e-9  # [m] consecutive points closer than this are merged
 # between the two branches at a crossing (half a figure-8).
 MAX_STEP_M = 0.010
 ARC_MARGIN_M = 0.003
+# A crest vertex whose direction changes by more than this is a corner (docs/design.md, "Curves and
+# corners"): a polygon's vertex, never a resampled smooth curve (0.01 rad a point on a 3 cm radius).
+CORNER_MIN_TURN_RAD = 0.3
 
 __all__ = [
     "ARC_MARGIN_M",
+    "CORNER_MIN_TURN_RAD",
     "DEFAULT_SPACING",
     "MAX_STEP_M",
     "Contour",
+    "CornerReading",
     "TouchObject",
     "TouchReading",
     "TouchWorld",
@@ -416,12 +425,41 @@ def _nan3() -> np.ndarray:
     return np.full(3, np.nan)
 
 
+def _wrap_angle(a: float) -> float:
+    """An angle in (-pi, pi]."""
+    a = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if a <= -math.pi + 1e-15 else a
+
+
+@dataclass(frozen=True, eq=False)
+class CornerReading:
+    """A corner of the crest in the field of view, as the tactile image shows it.
+
+    ``uv_px`` the vertex (u, v) [px] and ``depth_m`` its depth Z as seen [m]; ``turn_rad`` the
+    contour's change of direction there, from the incoming to the outgoing edge, measured like beta
+    (from +u toward +v, so a left turn of a counter-clockwise contour is negative), in (-pi, pi];
+    ``heading_rad`` the outgoing edge's direction away from the vertex in (-pi, pi], 0 when the
+    sensor's x axis points along it (what is left to turn). Which edge is outgoing is what the image
+    alone tells: the one pointing more along +u, ahead (docs/design.md, "Curves and corners").
+    """
+
+    uv_px: np.ndarray
+    depth_m: float
+    turn_rad: float
+    heading_rad: float
+
+    def as_array(self) -> np.ndarray:
+        """(u [px], v [px], Z [m], turn [rad], heading [rad]): ContourMeasurement's ``corner``."""
+        return np.array([self.uv_px[0], self.uv_px[1], self.depth_m, self.turn_rad, self.heading_rad])
+
+
 @dataclass(frozen=True, eq=False)
 class TouchReading:
     """Ground truth of one touch: the tactile points and features, or NaNs when not in contact.
 
     ``contact_point`` is the gel centre in B: the camera origin plus delta (z_rest without
-    contact) along the optical axis. ``arc`` is the arc length of the contour point nearest to it
+    contact) along the optical axis. ``corner``: the crest's corner in view (see
+    :class:`CornerReading`), None without one. ``arc`` is the arc length of the contour point nearest to it
     (near the previous reading's arc when one was given, see :meth:`TouchWorld.sense`; NaN when
     the contour is farther than the gel's half-diagonal), ``path_error`` that distance.
     """
@@ -433,6 +471,11 @@ class TouchReading:
     arc: float = math.nan
     contact_point: np.ndarray = field(default_factory=_nan3)
     path_error: float = math.nan
+    # The corner in view, if any; ``extrapolated``: a column crosses no crest (a corner between
+    # the columns) and its point lies on the other point's edge extended past the vertex (on the
+    # outgoing edge's line when neither column crosses one; then a row may lie outside the image).
+    corner: CornerReading | None = None
+    extrapolated: bool = False
 
 
 def _contour_features(s1: np.ndarray, s2: np.ndarray, f: float, cx: float, cy: float) -> np.ndarray:
@@ -482,6 +525,95 @@ class TouchWorld:
         self._sense_radius = math.sqrt(half_x**2 + half_y**2 + self._zc**2) + 2.0 * self.contour.spacing
         gel_half_x = max(k.cx, k.width - k.cx) * k.z_rest / k.f
         self._footprint = math.hypot(gel_half_x, half_y)  # the gel's half-diagonal at rest [m]
+        self._width = float(k.width)
+        self._corner_ids = self._corner_vertices()
+
+    def _corner_vertices(self) -> np.ndarray:
+        """Indices of the crest's vertices where its direction turns by more than
+        ``CORNER_MIN_TURN_RAD`` (an open contour's ends are none)."""
+        P = self._crest
+        n = len(P)
+        if n < 3:
+            return np.empty(0, dtype=int)
+        idx = np.arange(n) if self.contour.closed else np.arange(1, n - 1)
+        d_in = _unit_rows(P[idx] - P[(idx - 1) % n])
+        d_out = _unit_rows(P[(idx + 1) % n] - P[idx])
+        cos_turn = np.clip(np.einsum("ij,ij->i", d_in, d_out), -1.0, 1.0)
+        return idx[np.arccos(cos_turn) > CORNER_MIN_TURN_RAD]
+
+    def corner_in_view(self, T_BC: np.ndarray) -> CornerReading | None:
+        """The crest's corner in the image nearest its centre, pressing into the gel; None if none."""
+        R, t = self._pose(T_BC)
+        found = self._corner(R, t)
+        return None if found is None else found[0]
+
+    def _seen_depth(self, Z: float) -> float:
+        c = self.obj.compliance
+        return self._z_rest - (self._z_rest - Z) * (1.0 - c) if (c > 0.0 and Z < self._z_rest) else Z
+
+    def _corner(self, R: np.ndarray, t: np.ndarray) -> tuple[CornerReading, np.ndarray, np.ndarray] | None:
+        """The corner in view (nearest the image centre) with, in C, its vertex and the unit
+        directions of its incoming and outgoing edges away from it (3, 3): None without one."""
+        ids = self._corner_ids
+        if ids.size == 0:
+            return None
+        centre = t + R[:, 2] * self._zc
+        near = ids[np.linalg.norm(self._crest[ids] - centre, axis=1) <= self._sense_radius]
+        best: tuple[float, int, float, float, float] | None = None
+        for i in near:
+            V = (self._crest[i] - t) @ R
+            Z = self._seen_depth(float(V[2]))
+            if not (0.0 < Z < self._z_rest and V[2] > 0.0):
+                continue
+            u = self._f * V[0] / Z + self._cx
+            v = self._f * V[1] / Z + self._cy
+            if not (0.0 <= u < self._width and 0.0 <= v < self._height):
+                continue
+            dist = math.hypot(u - self._cx, v - self._cy)
+            if best is None or dist < best[0]:
+                best = (dist, int(i), u, v, Z)
+        if best is None:
+            return None
+        _, i, u, v, Z = best
+        n = len(self._crest)
+        V = (self._crest[i] - t) @ R
+        rays = [(self._crest[(i + step) % n] - t) @ R - V for step in (-1, 1)]
+        rays = [r / np.linalg.norm(r) for r in rays]
+        angles = [math.atan2(r[1], r[0]) for r in rays]
+        # The outgoing edge is the one pointing more along +u (ahead), as the image tells.
+        k_out = 1 if math.cos(angles[1]) >= math.cos(angles[0]) else 0
+        heading_out = angles[k_out]
+        heading_in = _wrap_angle(angles[1 - k_out] + math.pi)  # the direction of travel into the vertex
+        corner = CornerReading(np.array([u, v]), Z, _wrap_angle(heading_out - heading_in), heading_out)
+        return corner, V, np.stack([rays[1 - k_out], rays[k_out]])
+
+    def _edge_of(self, s: np.ndarray, V: np.ndarray, rays: np.ndarray) -> np.ndarray | None:
+        """The edge (a ray from the vertex V, in C) tactile point s lies on: the one pointing most
+        toward it."""
+        X = np.array([(s[0] - self._cx) * s[2] / self._f, (s[1] - self._cy) * s[2] / self._f, s[2]])
+        w = X[:2] - V[:2]
+        if np.linalg.norm(w) < 1e-9:
+            return None
+        return rays[int(np.argmax(rays[:, :2] @ w))]
+
+    def _edge_point(self, column: int, V: np.ndarray, d: np.ndarray | None) -> np.ndarray | None:
+        """Where the line through the vertex V along edge d (in C) crosses a column's plane: what
+        the column would cross had the contour gone on straight. Its row may lie outside the image
+        (a steep edge during a turn in place); within five image heights of the centre."""
+        if d is None:
+            return None
+        k = self._slopes[column]
+        denom = d[0] - k * d[2]
+        if abs(denom) < 1e-9:
+            return None
+        q = V + (-(V[0] - k * V[2]) / denom) * d
+        Z = self._seen_depth(float(q[2]))
+        if not (q[2] > 0.0 and Z > 0.0):
+            return None
+        v = self._f * q[1] / Z + self._cy
+        if abs(v - self._cy) > 5.0 * self._height:
+            return None
+        return np.array([self._columns[column], v, Z])
 
     # --- sensing ---------------------------------------------------------------------------------
 
@@ -532,6 +664,11 @@ class TouchWorld:
         tight curve): the crossing whose v is nearest the previous reading's v on that column,
         when a previous reading in contact is given, else the one nearest the image centre row.
 
+        Corners: the reading carries the crest's corner in view (``corner``, see
+        :class:`CornerReading`); with one in view, a column that crosses no crest gets the other
+        point's edge extended past the vertex, and when neither column crosses one, both get the
+        outgoing edge's line (``extrapolated``; docs/design.md, "Curves and corners").
+
         The reading's arc follows the contour continuously: given a previous reading with a finite
         arc, the nearest contour point is sought only within ``max_step_m`` (the farthest the gel
         centre moves between two readings [m]) plus ``ARC_MARGIN_M`` of that arc, so that at a
@@ -546,10 +683,28 @@ class TouchWorld:
         R, t = self._pose(T_BC)
         c1, c2 = self._crossings(R, t)
         axis = R[:, 2]
-        if len(c1) and len(c2):
-            prev_ok = previous is not None and previous.contact
+        found = self._corner(R, t)
+        corner = None if found is None else found[0]
+        prev_ok = previous is not None and previous.contact
+        s1 = s2 = None
+        if len(c1):
             s1 = self._pick(c1, previous.s1[1] if prev_ok else self._cy)  # type: ignore[union-attr]
+        if len(c2):
             s2 = self._pick(c2, previous.s2[1] if prev_ok else self._cy)  # type: ignore[union-attr]
+        extrapolated = False
+        if found is not None and (s1 is None or s2 is None):
+            # A corner in view and a column that crosses no crest: it gets the other point's edge
+            # extended past the vertex, or, when neither column crosses one (the middle of a sharp
+            # turn in place), both get the outgoing edge's line (docs/design.md, "Curves and corners").
+            _, V, rays = found
+            if s1 is None and s2 is None:
+                s1, s2 = self._edge_point(0, V, rays[1]), self._edge_point(1, V, rays[1])
+            elif s1 is None:
+                s1 = self._edge_point(0, V, self._edge_of(s2, V, rays))  # type: ignore[arg-type]
+            else:
+                s2 = self._edge_point(1, V, self._edge_of(s1, V, rays))
+            extrapolated = s1 is not None and s2 is not None
+        if s1 is not None and s2 is not None:
             xi = _contour_features(s1, s2, self._f, self._cx, self._cy)
             contact_point = t + axis * xi[3]
             contact = True
@@ -565,7 +720,7 @@ class TouchWorld:
             arc, dist, _ = self.contour.nearest(contact_point)
         if dist > self._footprint:
             arc = math.nan
-        return TouchReading(contact, s1, s2, xi, float(arc), contact_point, float(dist))
+        return TouchReading(contact, s1, s2, xi, float(arc), contact_point, float(dist), corner, extrapolated)
 
     @staticmethod
     def _pick(candidates: np.ndarray, v_ref: float) -> np.ndarray:

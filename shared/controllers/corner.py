@@ -1,0 +1,184 @@
+"""Corners: slow down before a sharp one, turn in place about the contact point at its vertex.
+
+At a polygon's corner the paper's features stop describing the contour: the two image columns
+sit on different edges (the features are a chord across the corner) or one column crosses no
+contour at all. What the tactile image shows there, the contour turning inside the field of view,
+is the corner feature (``ContourMeasurement.corner``): the vertex's pixel and depth, the turn, and
+the outgoing edge's heading, which is what is left to turn. Every controller handles it the same
+way (docs/design.md, "Curves and corners"), so that the comparison stays fair:
+
+- approach: the forward speed reference v_xd (eq. 10's, VBT-MPC's cost reference) is capped at
+  ``approach_gain`` times the vertex's distance ahead (at least ``creep_mps``), so the sensor
+  arrives at the vertex slowly; the controller's own law keeps following the incoming edge;
+- turn: once the vertex is within ``turn_distance_m`` of the optical axis, the sensor turns about
+  its optical axis (the contact point) until the outgoing edge lies along its x axis: w_z drives
+  the heading to zero, a small twist holds the vertex under the gel's centre and the depth at
+  delta_d; the controller's law resumes, with fresh memory, when the heading is below ``exit_rad``.
+
+A corner that turns by less than ``min_turn_rad`` (the hexagon's 60 degrees) is left to the
+controller's law, and so is one the sensor has turned at, while it stays in view, or one whose
+outgoing edge lies within ``turned_rad`` of the sensor's x axis already. The vertex is a
+point fixed on the object: between frames it is carried along with the twist sent
+(``CornerTracker``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# A vertex seen within this distance of the tracked one is the same corner [m] (the next corner of
+# a polygon is centimetres away; a frame's vertex noise is a few pixels, 0.2 mm).
+SAME_CORNER_M = 3e-3
+
+__all__ = ["CornerConfig", "CornerObservation", "CornerTracker", "TrackedCorner", "turn_in_place_twist"]
+
+
+@dataclass(frozen=True)
+class CornerConfig:
+    """How the controllers handle corners (see the module doc); ``enabled=False`` is the paper's."""
+
+    enabled: bool = True
+    min_turn_rad: float = 1.25  # a corner turning by more than this makes the sensor stop and turn
+    approach_gain: float = 1.5  # [1/s] v_xd <= this times the vertex's distance ahead
+    creep_mps: float = 0.001  # [m/s] the least v_xd cap, so that the vertex is reached
+    turn_distance_m: float = 0.3e-3  # the vertex this close ahead of the optical axis: turn
+    turn_gain: float = 3.0  # [1/s] w_z = gain * heading during the turn ...
+    turn_rate: float = 0.8  # [rad/s] ... at most this fast
+    hold_gain: float = 2.0  # [1/s] on the vertex's offset from the gel's centre and on the depth
+    hold_speed_mps: float = 0.003  # [m/s] the holding twist's largest linear speed
+    exit_rad: float = 0.05  # the turn ends when the outgoing heading is below this
+    # A corner whose outgoing edge is this close to the x axis is not turned at (again): the
+    # sensor is on the outgoing edge already, whatever its tracking says.
+    turned_rad: float = 0.3
+    max_age_s: float = 1.0  # a corner not seen again for this long is forgotten
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ValueError(f"corner enabled must be a bool, got {self.enabled!r}")
+        for name in (
+            "min_turn_rad",
+            "approach_gain",
+            "creep_mps",
+            "turn_distance_m",
+            "turn_gain",
+            "turn_rate",
+            "hold_gain",
+            "hold_speed_mps",
+            "exit_rad",
+            "turned_rad",
+            "max_age_s",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"corner {name} must be positive, got {value!r}")
+        if not self.exit_rad < self.turned_rad < self.min_turn_rad < math.pi:
+            raise ValueError(
+                f"corner exit_rad {self.exit_rad} < turned_rad {self.turned_rad} < min_turn_rad"
+                f" {self.min_turn_rad} < pi is needed"
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class CornerObservation:
+    """A measured corner: ``values`` = (u [px], v [px], Z [m], turn [rad], heading [rad]) of the
+    frame captured at ``capture_t`` [s] (the controller's clock)."""
+
+    values: np.ndarray
+    capture_t: float
+
+
+@dataclass(frozen=True)
+class TrackedCorner:
+    """The corner now, in C: the vertex (X, Y, Z) [m], the turn and the outgoing heading [rad];
+    ``done`` once the sensor has turned at it."""
+
+    X: float
+    Y: float
+    Z: float
+    turn: float
+    heading: float
+    done: bool = False
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class CornerTracker:
+    """The newest corner seen, carried to the present with the twist the sensor moved with."""
+
+    def __init__(self, f: float, cx: float, cy: float, max_age_s: float) -> None:
+        self._f, self._cx, self._cy = f, cx, cy
+        self.max_age_s = max_age_s
+        self._p: np.ndarray | None = None  # vertex (X, Y, Z) in C [m]
+        self._turn = 0.0
+        self._heading = 0.0
+        self._t = 0.0  # the time the state is at
+        self._seen_t = -math.inf  # capture time of the newest observation used
+        self.done = False  # the sensor has turned at this corner
+
+    def reset(self) -> None:
+        self._p = None
+        self._seen_t = -math.inf
+        self.done = False
+
+    def mark_done(self) -> None:
+        """The sensor turned at the tracked corner: it stays done while it is in view."""
+        self.done = self._p is not None
+
+    def _move(self, dt: float, twist: np.ndarray) -> None:
+        """A point fixed on the object moves in C as dX/dt = -v - w x X; a direction's angle in
+        C's x-y plane as d(heading)/dt = -w_z."""
+        if self._p is None or dt <= 0.0:
+            return
+        v, w = twist[:3], twist[3:]
+        self._p = self._p + dt * (-v - np.cross(w, self._p))
+        self._heading = _wrap(self._heading - dt * float(w[2]))
+
+    def update(
+        self, t: float, observation: CornerObservation | None, twist: np.ndarray
+    ) -> TrackedCorner | None:
+        """The corner at time t [s], given the newest observation (None: the newest frame showed
+        none, or was lost) and the twist applied since the previous update."""
+        self._move(t - self._t, twist)
+        self._t = t
+        if observation is not None and observation.capture_t > self._seen_t:
+            u, v, Z, turn, heading = (float(a) for a in observation.values)
+            previous = self._p
+            self._p = np.array([(u - self._cx) * Z / self._f, (v - self._cy) * Z / self._f, Z])
+            self._turn, self._heading = turn, heading
+            self._seen_t = observation.capture_t
+            self._t = observation.capture_t
+            self._move(t - observation.capture_t, twist)  # the frame is some tens of ms old
+            self._t = t
+            if previous is None or np.linalg.norm(self._p[:2] - previous[:2]) > SAME_CORNER_M:
+                self.done = False  # another corner
+        if self._p is None or t - self._seen_t > self.max_age_s:
+            self._p = None
+            self.done = False
+            return None
+        return TrackedCorner(
+            float(self._p[0]), float(self._p[1]), float(self._p[2]), self._turn, self._heading, self.done
+        )
+
+
+def turn_in_place_twist(
+    corner: TrackedCorner, config: CornerConfig, xi_desired: tuple[float, ...]
+) -> np.ndarray:
+    """The twist that turns the sensor about its optical axis at the vertex (see the module doc).
+
+    Signs from the tactile model's rows (docs/design.md, "Signs"): the vertex moves as dX/dt =
+    -v_x, dY/dt = -v_y, dZ/dt = -v_z; the heading as -w_z. The pitch is held (w_y = 0): at the
+    vertex the estimate's alpha comes from a chord or an extended edge, nothing to steer by.
+    """
+    k = config.hold_gain
+    cap = config.hold_speed_mps
+    twist = np.zeros(6)
+    twist[0] = np.clip(k * corner.X, -cap, cap)
+    twist[1] = np.clip(k * corner.Y, -cap, cap)
+    twist[2] = np.clip(k * (corner.Z - xi_desired[3]), -cap, cap)
+    twist[5] = np.clip(config.turn_gain * corner.heading, -config.turn_rate, config.turn_rate)
+    return twist

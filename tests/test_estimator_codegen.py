@@ -1,0 +1,35 @@
+"""The compiled EKF prediction step is FeatureEKF's own, to rounding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.estimator import EKFConfig, FeatureEKF
+from shared.estimator_codegen import compiled_propagate
+from shared.tactile_model import TactileModel
+
+
+@pytest.mark.parametrize("config", [EKFConfig(), EKFConfig(max_curvature=20.0)])
+def test_compiled_propagate_matches_the_filter(config: EKFConfig) -> None:
+    ekf = FeatureEKF(TactileModel(), config)
+    fast = compiled_propagate(ekf)
+    if fast is None:
+        pytest.skip("no C compiler: the compiled prediction is off")
+    rng = np.random.default_rng(4)
+    for k in range(20):
+        # Points near the columns and the rest depth, beta sometimes past its range, a curvature
+        # sometimes past its limit: every branch of the step.
+        x = np.array([80.0, 120.0, 0.022, 240.0, 125.0, 0.0219, 0.001, 0.02, 0.01, 0.0003, 0.0])
+        x += rng.normal(0.0, [2.0, 10.0, 3e-4, 2.0, 10.0, 3e-4, 1e-3, 0.5, 0.05, 1e-4, 0.0])
+        x[7] = rng.uniform(-2.5, 2.5)
+        x[10] = rng.normal(0.0, 30.0)
+        L = rng.normal(size=(11, 11)) * 10.0 ** rng.uniform(-4, -1, size=11)
+        P = L @ L.T
+        nu = rng.normal(0.0, [0.02, 0.005, 0.002, 0.05, 0.05, 0.3])
+        h = 0.02 if k % 2 else 0.004
+        x_fast, P_fast = fast(x, P, nu, h)
+        x_ref, P_ref = ekf._propagate(x, P, nu, h)
+        assert x_fast.shape == x_ref.shape and P_fast.shape == P_ref.shape
+        np.testing.assert_allclose(x_fast, x_ref, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(P_fast, P_ref, rtol=1e-10, atol=1e-14 * np.abs(P_ref).max())
