@@ -46,8 +46,10 @@ REAL_EDGE_ANGLES = {"edge_25": 0.11, "edge_30": 1.53, "edge_35": 0.08, "edge_40"
 # edge_30's edge leans the other way than its eye-read angle says: the crest's sharp colour
 # transition (the green channel's largest horizontal gradient per row) runs from u = 80 at v = 60
 # to u = 74 at v = 190, and both boundaries of the contact region lean the same way (1.60, 1.61
-# rad). The check uses that measurement there, and the eye-read angle within 0.1 rad.
-MEASURED_EDGE_ANGLES = {**REAL_EDGE_ANGLES, "edge_30": 1.615}
+# rad). The check uses that measurement there, and the eye-read angle within 0.1 rad. edge_25's
+# crest is at 0.182 rad (the hand label, tests/data/gelsight-mini-real/labels.json; 0.11 was the
+# stripe's axis): the check uses the label there (tests/test_real_frames.py checks all the labels).
+MEASURED_EDGE_ANGLES = {**REAL_EDGE_ANGLES, "edge_30": 1.615, "edge_25": 0.182}
 TINY = NnalfConfig(input_size=(64, 48), width=0.125, decoder_channels=(8, 8, 16, 16), head_channels=8)
 
 

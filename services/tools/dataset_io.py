@@ -3,7 +3,7 @@ the segmenter's training).
 
 Layout of a dataset folder ``DIR`` (ids are the sample indices, zero-padded to 6 digits)::
 
-    DIR/index.json           {"seed", "split", "n", "samples": [{"id": "000000", "kind",
+    DIR/index.json           {"seed", "split", ["domain",] "n", "samples": [{"id": "000000", "kind",
                               "contact", "multi_contact"}, ...]}
     DIR/images/000000.png    the tactile image, RGB (stored by OpenCV, so in BGR order on disk
                               as PNG readers expect: any viewer shows the right colours)
@@ -98,12 +98,18 @@ def write_sample(root: str | Path, sid: str, sample: Sample) -> dict[str, Any]:
     }
 
 
-def write_index(root: str | Path, seed: int, split: str, entries: Sequence[dict[str, Any]]) -> Path:
+def write_index(
+    root: str | Path, seed: int, split: str, entries: Sequence[dict[str, Any]], domain: str = "mini"
+) -> Path:
     """Write ``index.json`` (entries sorted by id)."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     samples = sorted(entries, key=lambda e: e["id"])
-    head = json.dumps({"seed": int(seed), "split": str(split), "n": len(samples)})[:-1]
+    # The domain only when not the default: indexes of "mini" datasets read as they always did.
+    meta: dict[str, Any] = {"seed": int(seed), "split": str(split)}
+    if domain != "mini":
+        meta["domain"] = str(domain)
+    head = json.dumps({**meta, "n": len(samples)})[:-1]
     # One sample per line: readable, and diffs of two indexes line up.
     body = ",\n".join("  " + json.dumps(e) for e in samples)
     path = root / INDEX_FILE
@@ -176,6 +182,7 @@ class DatasetReader:
             raise ValueError(f"{index_file}: n = {index['n']} but {len(index['samples'])} samples listed")
         self.seed: int = int(index["seed"])
         self.split: str = str(index["split"])
+        self.domain: str = str(index.get("domain", "mini"))
         self.entries: list[dict[str, Any]] = list(index["samples"])
         self._by_id = {e["id"]: e for e in self.entries}
 

@@ -57,7 +57,7 @@ from tqdm import tqdm
 
 import shared.perception
 from services.tools.dataset_io import DatasetReader, sample_id, write_index, write_sample
-from shared.perception.dataset import SPLITS, make_sample
+from shared.perception.dataset import DOMAINS, SPLITS, make_sample
 from shared.perception.depth_from_rgb import ColourGradientModel, depth_from_rgb, fit_colour_to_gradient
 from shared.perception.extractors import Extractor, make_extractor, normalise_depth
 from shared.perception.lines import (
@@ -206,19 +206,25 @@ def _worker_init() -> None:
     _WORKER_MODEL = TactileModel()
 
 
-def _make_one(job: tuple[str, int, str, int]) -> dict[str, Any]:
-    out, seed, split, index = job
+def _make_one(job: tuple[str, int, str, int, str]) -> dict[str, Any]:
+    out, seed, split, index, domain = job
     global _WORKER_MODEL
     if _WORKER_MODEL is None:
         _WORKER_MODEL = TactileModel()
-    sample = make_sample(seed, index, split, _WORKER_MODEL)
+    sample = make_sample(seed, index, split, _WORKER_MODEL, domain)
     return write_sample(out, sample_id(index), sample)
 
 
 def make_dataset(
-    out: Path, n: int, seed: int, split: str, workers: int | None = None, progress: bool = True
+    out: Path,
+    n: int,
+    seed: int,
+    split: str,
+    workers: int | None = None,
+    progress: bool = True,
+    domain: str = "mini",
 ) -> list[dict[str, Any]]:
-    """Render and write samples 0 .. n-1 of ``(seed, split)`` and the index; returns its entries."""
+    """Render and write samples 0 .. n-1 of ``(seed, split, domain)`` and the index; returns its entries."""
     if n < 1:
         raise ValueError(f"--n must be >= 1, got {n}")
     if split not in SPLITS:
@@ -226,7 +232,9 @@ def make_dataset(
     if seed < 0:
         raise ValueError(f"--seed must be >= 0, got {seed}")
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(str(out), seed, split, i) for i in range(n)]
+    if domain not in DOMAINS:
+        raise ValueError(f"--domain must be one of {DOMAINS}, got {domain!r}")
+    jobs = [(str(out), seed, split, i, domain) for i in range(n)]
     n_workers = max(1, min(workers or os.cpu_count() or 1, n))
     bar = tqdm(total=n, desc=f"{split} dataset", unit="img", disable=not progress, mininterval=0.5)
     entries = []
@@ -244,7 +252,7 @@ def make_dataset(
                 entries.append(entry)
                 bar.update()
     bar.close()
-    write_index(out, seed, split, entries)
+    write_index(out, seed, split, entries, domain)
     return sorted(entries, key=lambda e: e["id"])
 
 
@@ -252,7 +260,9 @@ def cmd_dataset_make(args: argparse.Namespace) -> int:
     seed = args.seed if args.seed is not None else (DEFAULT_TEST_SEED if args.split == "test" else 0)
     out = Path(args.out)
     try:
-        entries = make_dataset(out, args.n, seed, args.split, args.workers, progress=not args.quiet)
+        entries = make_dataset(
+            out, args.n, seed, args.split, args.workers, progress=not args.quiet, domain=args.domain
+        )
     except ValueError as error:
         print(f"vbt dataset make: {error}", file=sys.stderr)
         return 2
@@ -622,6 +632,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     make.add_argument("--split", choices=SPLITS, required=True, help="train or held-out test shapes")
     make.add_argument("--out", required=True, help="output folder")
     make.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    make.add_argument(
+        "--domain",
+        choices=DOMAINS,
+        default="mini",
+        help="render parameters and edge geometry around the measured Mini (default), or the wide "
+        "domain randomisation NNaLF trains on",
+    )
     make.add_argument("--quiet", action="store_true", help="no progress bar")
     make.set_defaults(func=cmd_dataset_make)
     depth_model = dataset_sub.add_parser(

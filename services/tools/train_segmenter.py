@@ -5,8 +5,12 @@ written by `vbt dataset make` (layout in services/tools/dataset_io.py).
         [--resume] [--device cpu|cuda] [--input-size W H] [--width M] ...
 
 Data: every image is resized once to the network's input size (``cv2.INTER_AREA``, as at
-inference) and held in memory with its target mask (the target contour's contact footprint,
-area-resized to a soft mask: the share of each input pixel that is in contact). Augmentation, on
+inference) and held in memory with its target mask, area-resized to a soft mask (the share of
+each input pixel inside it). ``--target crest`` (the default): a band of ``--band-px`` (5) sensor
+pixels either side of the target's labelled crest pixels (:func:`crest_band`), so that
+the fitted line follows the crest (the label) rather than the footprint's axis, which an
+asymmetric edge (a tilted cube: one face wide, the other steep) pulls aside and turns.
+``--target footprint``: the whole contact footprint (the first shipped network's). Augmentation, on
 the fly per batch: horizontal and vertical flips (image and mask together), per-channel gain,
 gamma and offset (colour jitter; gamma scales the shading's log contrast), a smooth
 multiplicative illumination field, Gaussian blur and camera noise.
@@ -37,6 +41,7 @@ time (over a second) to every `vbt` start.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -88,11 +93,53 @@ class SplitArrays:
         return len(self.ids)
 
 
+TARGETS = ("crest", "footprint")
+GAP_PX = 30  # [px] crest pixels at most this far apart (in order along the crest) are joined
+
+
+def crest_band(shape: tuple[int, int], contour_px: np.ndarray, band_px: float) -> np.ndarray:
+    """The pixels of an (H, W) image within ``band_px`` of the crest pixels ``contour_px`` (K x 2,
+    [u, v], in order along the crest: the dataset's, all in contact), uint8 0/1.
+
+    Not cut to the contact footprint: on a strongly asymmetric ridge the steep side's footprint
+    is narrower than the band, and cutting it there would move the band's axis off the crest
+    (by about 2 px; the band's own line fit is within 1 px of the label without the cut).
+    """
+    h, w = shape
+    band = np.zeros((h, w), np.uint8)
+    uv = np.rint(np.asarray(contour_px, dtype=float).reshape(-1, 2)).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    uv = uv[inside]
+    if len(uv) == 0:
+        return band
+    band[uv[:, 1], uv[:, 0]] = 1
+    # Join neighbours along the crest up to GAP_PX apart: crest pixels judged just outside the
+    # footprint (a crest on its edge: a very asymmetric ridge) must not split the band.
+    for a, b in itertools.pairwise(uv):
+        if 1 < abs(a - b).max() <= GAP_PX:
+            cv2.line(band, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), 1)
+    r = max(math.floor(band_px), 0)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.dilate(band, disc)
+
+
 def load_split(
-    root: str | Path, input_size: tuple[int, int], limit: int | None = None, progress: bool = True
+    root: str | Path,
+    input_size: tuple[int, int],
+    limit: int | None = None,
+    progress: bool = True,
+    target: str = "footprint",
+    band_px: float = 5.0,
 ) -> SplitArrays:
-    """Read a `vbt dataset make` folder (images, masks, lines) at the network's input size."""
+    """Read a `vbt dataset make` folder (images, masks, lines) at the network's input size; the
+    masks are the target's contact footprint or (``target="crest"``) the :func:`crest_band` of its
+    crest."""
     from shared.perception.nnalf import resize_mask, resize_rgb
+
+    if target not in TARGETS:
+        raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
+    if not (math.isfinite(band_px) and band_px >= 1.0):
+        raise ValueError(f"--band-px must be >= 1, got {band_px}")
 
     reader = DatasetReader(root)
     entries = reader.entries if limit is None else reader.entries[: max(int(limit), 0)]
@@ -126,6 +173,8 @@ def load_split(
             raise ValueError(f"{label_path(root, sid)}: cannot read labels ({error})") from error
         if mask.shape != rgb.shape[:2]:
             raise ValueError(f"{label_path(root, sid)}: mask shape {mask.shape} differs from the image's")
+        if target == "crest":
+            mask = crest_band(mask.shape, contour, band_px)
         images[i] = resize_rgb(rgb, input_size)
         masks[i] = np.rint(resize_mask(mask, input_size) * 255.0).astype(np.uint8)
         lines.append(ground_truth_line(center, angle, contour))
@@ -426,13 +475,18 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         best_epoch = int(resumed.get("best_epoch", 0))
         start_epoch = int(resumed["epoch"])
     progress = not args.quiet
-    train_data = load_split(args.data, config.input_size, args.limit, progress)
-    val_data = load_split(args.val, config.input_size, args.val_limit, progress)
+    target, band_px = str(args.target), float(args.band_px)
+    if resumed is not None and "target" in resumed:
+        target, band_px = str(resumed["target"]), float(resumed["band_px"])
+    train_data = load_split(args.data, config.input_size, args.limit, progress, target, band_px)
+    val_data = load_split(args.val, config.input_size, args.val_limit, progress, target, band_px)
     if not args.quiet:
         print(
             f"NNaLF UNet++/ResNet18 width {config.width}, input {config.input_size}, "
             f"{parameter_count(model) / 1e6:.2f} M parameters; {len(train_data)} train / {len(val_data)} val "
-            f"images; {device}, epochs {start_epoch + 1}..{args.epochs}",
+            f"images; target {target}"
+            + (f" (band {band_px:g} px)" if target == "crest" else "")
+            + f"; {device}, epochs {start_epoch + 1}..{args.epochs}",
             file=sys.stderr,
         )
     batch = int(args.batch)
@@ -474,7 +528,14 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             save_segmenter(
                 out / BEST_FILE,
                 model,
-                {"epoch": epoch + 1, "score": score, "val": metrics, "val_dir": str(args.val)},
+                {
+                    "epoch": epoch + 1,
+                    "score": score,
+                    "val": metrics,
+                    "val_dir": str(args.val),
+                    "target": target,
+                    "band_px": band_px,
+                },
             )
         last = {
             "epoch": epoch + 1,
@@ -489,7 +550,14 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             state_path,
             model,
             optimizer,
-            {"epoch": epoch + 1, "best_score": best_score, "best_epoch": best_epoch, "history": history},
+            {
+                "epoch": epoch + 1,
+                "best_score": best_score,
+                "best_epoch": best_epoch,
+                "history": history,
+                "target": target,
+                "band_px": band_px,
+            },
         )
         (out / HISTORY_FILE).write_text(json.dumps(history, indent=1) + "\n")
         if not args.quiet:
@@ -542,6 +610,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--head-channels", type=int, default=None, help="full-size block's channels (16)")
     parser.add_argument("--deep-supervision", action="store_true", help="add X^{0,1..3}'s heads to the loss")
     parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the forward pass")
+    parser.add_argument(
+        "--target",
+        choices=TARGETS,
+        default="crest",
+        help="what the network marks: a band around the target's crest (default) or its whole footprint",
+    )
+    parser.add_argument(
+        "--band-px", type=float, default=5.0, help="the crest band's half-width [sensor px] (default 5)"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--limit", type=int, default=None, help="use the first N training images")

@@ -57,6 +57,16 @@ when the distractor's own contact shows in the image (at least 20 px).
 Render parameters (lights, colours, background, specks, gel, blur, noise) come from
 :func:`~shared.perception.render.random_render_params`, one draw per sample.
 
+Domains (``domain``, the dataset tools' ``--domain``): ``"mini"`` (the default, and the held-out
+test split's of Table I) is all of the above, around the measured Mini. ``"wide"`` is the domain
+randomisation NNaLF trains on, so that it holds on real frames: the wide render parameters of
+``random_render_params`` (lights, gel tint and grain, exposure, blur, noise, gel response), ridge
+asymmetries up to ``WIDE_ASYMMETRY`` = 0.75 (a 90-degree cube edge tilted up to about 25 degrees
+about itself: one face shallow and wide, the other steep; corners keep 0.3, a stronger asymmetry
+folds the flanks over at the vertex), and ``WIDE_END_IN_VIEW_SHARE`` = 0.4
+of the straight edges ending in the image, half of those at both ends (a finite edge of
+``WIDE_SEGMENT_PX`` = 100-220 px, a 6-14 mm cube's edge, its end faces as cliffs).
+
 Labels (:class:`Sample`):
 
 - ``depth``: the gel's depth Z [m] per pixel (``TactileFrame.depth``; ``z_rest`` at rest);
@@ -119,6 +129,11 @@ PRESS_RANGE_M = (0.3e-3, 2.0e-3)  # indentation of the target at its point neare
 MAX_TILT_RAD = math.radians(3.0)  # sensor pitch and roll against the object's plane, each
 MULTI_CONTACT_SHARE = 0.3  # of the contact frames
 END_IN_VIEW_SHARE = 0.15  # of the straight edges
+DOMAINS = ("mini", "wide")  # see the module docstring
+ASYMMETRY = 0.3  # ridge asymmetry U(-a, a), "mini"
+WIDE_ASYMMETRY = 0.75  # "wide"
+WIDE_END_IN_VIEW_SHARE = 0.4  # of the straight edges, "wide"; half of them end at both ends
+WIDE_SEGMENT_PX = (100.0, 220.0)  # length of a straight edge that ends at both ends, "wide"
 FOLLOWING_SHARE = 0.5  # of the targets: headed along x, as when the contour is being followed
 FOLLOWING_SPREAD_RAD = 0.6
 TARGET_MARGIN_PX = 20.0  # a distractor is at least this much farther from the centre than the target
@@ -139,7 +154,8 @@ class Scene:
     ``profiles``: one per crest; ``bumps``: spherical distractors; ``target``: the target crest's
     index (0) or None (no contour); ``kind``: the target's shape (or "none"); ``distractor``:
     "none", "edge" or "bump"; ``press_m``, ``pitch_rad``, ``roll_rad``: see the module
-    docstring; ``shape``: the target shape's parameters (``radius_mm``, ``interior_deg``, ...).
+    docstring; ``shape``: the target shape's parameters (``radius_mm``, ``interior_deg``, ...);
+    ``domain``: "mini" or "wide" (the module docstring's domains).
     """
 
     split: str
@@ -154,6 +170,7 @@ class Scene:
     pitch_rad: float
     roll_rad: float
     shape: Mapping[str, float] = field(default_factory=dict)
+    domain: str = "mini"
 
 
 @dataclass(eq=False)
@@ -260,7 +277,7 @@ def _heading(rng: np.random.Generator) -> float:
 
 
 def _target_shape(
-    rng: np.random.Generator, kind: str, split: str, k: SensorIntrinsics
+    rng: np.random.Generator, kind: str, split: str, k: SensorIntrinsics, domain: str = "mini"
 ) -> tuple[np.ndarray, dict[str, float], bool]:
     """The target's crest in pixels (N, 2), its shape parameters and whether its ends are flat."""
     centre = np.array([k.cx, k.cy])
@@ -270,6 +287,19 @@ def _target_shape(
     if kind == "straight":
         d = np.array([math.cos(theta), math.sin(theta)])
         anchor = centre + float(rng.uniform(-60.0, 60.0)) * np.array([-d[1], d[0]])
+        if domain == "wide":
+            ends = rng.uniform()
+            if ends < 0.5 * WIDE_END_IN_VIEW_SHARE:  # a finite edge, like a cube's, both ends in view
+                half = 0.5 * float(rng.uniform(*WIDE_SEGMENT_PX))
+                mid = anchor + float(rng.uniform(-40.0, 40.0)) * d
+                pts = np.stack([mid - half * d, mid + half * d])
+                return pts, {"angle_rad": theta, "end_in_view": 2.0}, True
+            if ends < WIDE_END_IN_VIEW_SHARE:
+                end = anchor + float(rng.uniform(-60.0, 60.0)) * d
+                pts = np.stack([end - _FAR_PX * d, end])
+                return pts, {"angle_rad": theta, "end_in_view": 1.0}, True
+            pts = np.stack([anchor - _FAR_PX * d, anchor + _FAR_PX * d])
+            return pts, {"angle_rad": theta, "end_in_view": 0.0}, False
         if rng.uniform() < END_IN_VIEW_SHARE:
             end = anchor + float(rng.uniform(-60.0, 60.0)) * d
             pts = np.stack([end - _FAR_PX * d, end])
@@ -387,7 +417,11 @@ class _Ridge:
 
 
 def _random_profile(
-    rng: np.random.Generator, max_indentation: float, flat: bool, shape: str | None = None
+    rng: np.random.Generator,
+    max_indentation: float,
+    flat: bool,
+    shape: str | None = None,
+    asymmetry: float = ASYMMETRY,
 ) -> RidgeProfile:
     height = max_indentation + float(rng.uniform(0.3e-3, 1.5e-3))
     shape = shape or str(rng.choice(["rounded", "trapezoid", "triangular"]))
@@ -395,7 +429,7 @@ def _random_profile(
         height=height,
         width=2.0 * height * float(rng.uniform(0.4, 1.2)),
         shape=shape,  # type: ignore[arg-type]
-        asymmetry=float(rng.uniform(-0.3, 0.3)),
+        asymmetry=float(rng.uniform(-asymmetry, asymmetry)),
         end_caps="flat" if flat else "round",
         top_fraction=float(rng.uniform(0.15, 0.6)),
     )
@@ -408,9 +442,11 @@ def _lift_ridge(
     plane: _Plane,
     flat: bool,
     k: SensorIntrinsics,
+    asymmetry: float = ASYMMETRY,
 ) -> _Ridge | None:
     """A ridge along the pixel polyline ``uv`` pressed ``press_m`` at its point nearest the image
-    centre, on the tilted plane; None if too little of it touches the gel in view."""
+    centre, on the tilted plane (profile asymmetry up to ``asymmetry``); None if too little of
+    it touches the gel in view."""
     uv = _trim(uv, k, margin=200.0)
     dense = _densify(uv)
     nearest = dense[int(np.argmin(np.hypot(dense[:, 0] - k.cx, dense[:, 1] - k.cy)))]
@@ -422,7 +458,7 @@ def _lift_ridge(
     if int(touching.sum()) < MIN_CONTACT_SAMPLES:
         return None
     max_indentation = float(k.z_rest - depth[view].min())
-    profile = _random_profile(rng, max_indentation, flat)
+    profile = _random_profile(rng, max_indentation, flat, asymmetry=asymmetry)
     return _Ridge(plane.lift(uv, z_c, k), profile, dense[touching], max_indentation)
 
 
@@ -437,7 +473,7 @@ def _min_separation(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _distractor_edge(
-    rng: np.random.Generator, target: _Ridge, plane: _Plane, k: SensorIntrinsics
+    rng: np.random.Generator, target: _Ridge, plane: _Plane, k: SensorIntrinsics, asymmetry: float
 ) -> _Ridge | None:
     centre = np.array([k.cx, k.cy])
     t_uv = target.contact_uv
@@ -448,7 +484,7 @@ def _distractor_edge(
     offset = float(rng.choice([-1.0, 1.0])) * float(rng.uniform(40.0, 150.0))
     anchor = centre + offset * n + float(rng.uniform(-40.0, 40.0)) * d
     uv = np.stack([anchor - _FAR_PX * d, anchor + _FAR_PX * d])
-    ridge = _lift_ridge(rng, uv, float(rng.uniform(0.2e-3, 1.5e-3)), plane, False, k)
+    ridge = _lift_ridge(rng, uv, float(rng.uniform(0.2e-3, 1.5e-3)), plane, False, k, asymmetry)
     if ridge is None:
         return None
     if _distance_from_centre(ridge.contact_uv, k) < _distance_from_centre(t_uv, k) + TARGET_MARGIN_PX:
@@ -482,24 +518,35 @@ def _distractor_bump(rng: np.random.Generator, target: _Ridge, k: SensorIntrinsi
 # --- the public API -----------------------------------------------------------------------------
 
 
-def sample_scene(rng: np.random.Generator, split: str, intrinsics: SensorIntrinsics | None = None) -> Scene:
-    """Draw one scene of the given split ("train" or "test"), see the module docstring."""
+def sample_scene(
+    rng: np.random.Generator,
+    split: str,
+    intrinsics: SensorIntrinsics | None = None,
+    domain: str = "mini",
+) -> Scene:
+    """Draw one scene of the given split ("train" or "test") and domain ("mini" or "wide"), see
+    the module docstring."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if domain not in DOMAINS:
+        raise ValueError(f"domain must be one of {DOMAINS}, got {domain!r}")
     k = intrinsics or SensorIntrinsics()
     shares = KIND_SHARES[split]
     kinds = list(shares)
     kind = str(kinds[int(rng.choice(len(kinds), p=np.array([shares[x] for x in kinds])))])
-    params = random_render_params(rng)
+    params = random_render_params(rng, domain=domain)
+    asymmetry = WIDE_ASYMMETRY if domain == "wide" else ASYMMETRY
     if kind == "none":
-        return Scene(split, kind, "none", (), (), (), None, params, 0.0, 0.0, 0.0, {})
+        return Scene(split, kind, "none", (), (), (), None, params, 0.0, 0.0, 0.0, {}, domain)
     for _ in range(_MAX_TRIES):
         pitch = float(rng.uniform(-MAX_TILT_RAD, MAX_TILT_RAD))
         roll = float(rng.uniform(-MAX_TILT_RAD, MAX_TILT_RAD))
         plane = _Plane(math.tan(pitch), math.tan(roll))
         press = float(np.exp(rng.uniform(*np.log(PRESS_RANGE_M))))
-        uv, shape, flat = _target_shape(rng, kind, split, k)
-        target = _lift_ridge(rng, uv, press, plane, flat, k)
+        uv, shape, flat = _target_shape(rng, kind, split, k, domain)
+        # A strongly asymmetric profile folds over itself at a polygon's vertex (the flanks'
+        # widths jump there): corners keep the measured range.
+        target = _lift_ridge(rng, uv, press, plane, flat, k, ASYMMETRY if kind == "corner" else asymmetry)
         if target is None:
             continue
         crests, profiles, bumps = [target.crest], [target.profile], []
@@ -508,7 +555,7 @@ def sample_scene(rng: np.random.Generator, split: str, intrinsics: SensorIntrins
             distractor = "edge" if rng.uniform() < 0.5 else "bump"
             for _ in range(_MAX_TRIES):
                 if distractor == "edge":
-                    other = _distractor_edge(rng, target, plane, k)
+                    other = _distractor_edge(rng, target, plane, k, asymmetry)
                     if other is not None:
                         crests.append(other.crest)
                         profiles.append(other.profile)
@@ -533,6 +580,7 @@ def sample_scene(rng: np.random.Generator, split: str, intrinsics: SensorIntrins
             pitch,
             roll,
             dict(shape),
+            domain,
         )
     raise RuntimeError(f"could not place a {kind} contour in contact after {_MAX_TRIES} tries")
 
@@ -601,9 +649,11 @@ def render_sample(
     )
 
 
-def make_sample(seed: int, index: int, split: str, model: TactileModel | None = None) -> Sample:
-    """Sample ``index`` of the dataset ``(seed, split)``: ``rng = default_rng([seed, index])``."""
+def make_sample(
+    seed: int, index: int, split: str, model: TactileModel | None = None, domain: str = "mini"
+) -> Sample:
+    """Sample ``index`` of the dataset ``(seed, split, domain)``: ``rng = default_rng([seed, index])``."""
     if index < 0 or seed < 0:
         raise ValueError(f"seed and index must be >= 0, got {seed}, {index}")
     rng = np.random.default_rng([seed, index])
-    return render_sample(sample_scene(rng, split), rng, model)
+    return render_sample(sample_scene(rng, split, domain=domain), rng, model)

@@ -77,6 +77,9 @@ MemoryLayout = Literal["channels_last", "contiguous"]  # NHWC or NCHW tensors in
 Device = str  # "cpu", "cuda", "cuda:N", or "auto" (CUDA when torch sees one, else the CPU)
 Weighting = Literal["probability", "per_length"]
 MIN_MASS_SHARE = 0.25  # a region with less of the largest one's probability mass is not a candidate
+# [sensor px] segmented pieces at most this far apart count as one region: the crest band of a
+# sharp corner breaks at its vertex (chosen on the rendered validation split, see the weights' README)
+JOIN_GAP_PX = 25.0
 
 
 # --- configuration -------------------------------------------------------------------------------
@@ -417,11 +420,13 @@ def line_from_probability(
     min_area_px: float = 150.0,
     weighting: Weighting = "per_length",
     min_mass_share: float = MIN_MASS_SHARE,
+    join_gap_px: float = JOIN_GAP_PX,
 ) -> ContourLine | None:
     """The weighted line of the segmented region nearest the image centre, in sensor pixels.
 
     ``prob`` (h, w) float at the network's size; ``image_size`` = (width, height) of the sensor
-    image the line is mapped to. Regions: the 8-connected components above ``threshold``; those
+    image the line is mapped to. Regions: the 8-connected components above ``threshold``, pieces
+    up to ``join_gap_px`` sensor pixels apart joined into one (0: none joined); those
     of at least ``min_area_px`` (sensor pixels) and ``min_mass_share`` of the largest probability
     mass are candidates, and the one nearest the image centre (its nearest pixel) is the target,
     the dataset's (and a follower's) rule. None without a candidate. Weights of its pixels:
@@ -437,12 +442,20 @@ def line_from_probability(
         raise ValueError(f"threshold must be in (0, 1), got {threshold}")
     if weighting not in ("probability", "per_length"):
         raise ValueError(f"weighting must be 'probability' or 'per_length', got {weighting!r}")
+    if not (math.isfinite(join_gap_px) and join_gap_px >= 0.0):
+        raise ValueError(f"join_gap_px must be >= 0, got {join_gap_px}")
     h, w = p.shape
     sx, sy = image_size[0] / w, image_size[1] / h
     binary = (p > threshold).astype(np.uint8)
     if int(binary.sum()) * sx * sy < min_area_px:
         return None
-    n, labels = cv2.connectedComponents(binary, connectivity=8)
+    grouping = binary
+    reach = round(0.5 * join_gap_px / sx)  # each piece grown by half the gap, at the input's size
+    if reach > 0:
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
+        grouping = cv2.dilate(binary, disc)
+    n, labels = cv2.connectedComponents(grouping, connectivity=8)
+    labels *= binary  # the regions are the segmented pixels of each group
     if n > 2:
         flat = labels.ravel()
         mass = np.bincount(flat, weights=p.ravel(), minlength=n)
@@ -602,6 +615,7 @@ class NnalfExtractor:
     threshold: float = 0.5
     min_area_px: float = 150.0  # [sensor px] a smaller segmented region is no contact
     weighting: Weighting = "per_length"
+    join_gap_px: float = JOIN_GAP_PX  # [sensor px] see line_from_probability
 
     def __post_init__(self) -> None:
         if not 0.0 < self.threshold < 1.0:
@@ -610,6 +624,8 @@ class NnalfExtractor:
             raise ValueError(f"min_area_px must be >= 0, got {self.min_area_px}")
         if self.weighting not in ("probability", "per_length"):
             raise ValueError(f"weighting must be 'probability' or 'per_length', got {self.weighting!r}")
+        if not (math.isfinite(self.join_gap_px) and self.join_gap_px >= 0.0):
+            raise ValueError(f"join_gap_px must be >= 0, got {self.join_gap_px}")
 
     def segment(self, rgb: np.ndarray) -> np.ndarray:
         """Contact probabilities of the target contour (network size, float32 in [0, 1])."""
@@ -620,7 +636,12 @@ class NnalfExtractor:
         img = check_rgb(rgb)
         prob = self.segment(img)
         return line_from_probability(
-            prob, (img.shape[1], img.shape[0]), self.threshold, self.min_area_px, self.weighting
+            prob,
+            (img.shape[1], img.shape[0]),
+            self.threshold,
+            self.min_area_px,
+            self.weighting,
+            join_gap_px=self.join_gap_px,
         )
 
     def extract(self, image: np.ndarray) -> ContourLine | None:
@@ -645,6 +666,7 @@ def make_nnalf_extractor(
     precision: Precision = "fp32",
     layout: MemoryLayout = "channels_last",
     device: Device = "cpu",
+    join_gap_px: float = JOIN_GAP_PX,
 ) -> NnalfExtractor:
     """The registry's factory: the shipped checkpoint (or ``weights``) as an extractor.
 
@@ -659,5 +681,5 @@ def make_nnalf_extractor(
         torch.set_num_threads(int(threads))
     model = load_segmenter(DEFAULT_WEIGHTS if weights is None else weights)
     return NnalfExtractor(
-        Segmenter(model, mode, precision, layout, str(target)), threshold, min_area_px, weighting
+        Segmenter(model, mode, precision, layout, str(target)), threshold, min_area_px, weighting, join_gap_px
     )

@@ -383,7 +383,9 @@ class RenderParams:
     the camera to each light. ``ambient``: per channel, the share of the flat gel's brightness
     that no light's shading changes. Background: the degree-6 polynomial per channel (terms
     x^i y^j, i + j <= 6, x = (u - cx) / 160, y = (v - cy) / 160), an exposure gain, per-channel
-    gains, a shift of its centre (same units) and a number of dust specks. Gel: the Gaussian
+    gains, a shift of its centre (same units), a number of dust specks and a fixed grain (the
+    std [levels] and scale [px] of a smooth random field, 0 by default: the gel's own texture, which
+    differs from gel to gel). Gel: the Gaussian
     scales [px] and weights of the elastomer's response to a load, the number and gain of the
     contact steps, the bulge (a negative, narrower Gaussian response: with the fitted values it
     steepens the fall-off more than it lifts the gel) and the steepest slope the gel drapes down
@@ -410,6 +412,8 @@ class RenderParams:
     background_channel_gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
     background_shift: tuple[float, float] = (0.0, 0.0)
     n_specks: int = 40
+    background_texture: float = 0.0
+    background_texture_sigma_px: float = 1.5
     gel_sigmas_px: tuple[float, ...] = (7.3, 17.95)
     gel_weights: tuple[float, ...] = (0.41, 0.59)
     contact_iterations: int = 3
@@ -438,6 +442,8 @@ class RenderParams:
             raise ValueError("background gains must be positive")
         if self.n_specks < 0:
             raise ValueError("n_specks must be >= 0")
+        if not (self.background_texture >= 0.0 and self.background_texture_sigma_px > 0.0):
+            raise ValueError("background_texture must be >= 0 and background_texture_sigma_px positive")
         if len(self.gel_sigmas_px) != len(self.gel_weights) or not self.gel_sigmas_px:
             raise ValueError("gel_sigmas_px and gel_weights must be non-empty and of the same length")
         if min(self.gel_sigmas_px) <= 0 or min(self.gel_weights) < 0 or sum(self.gel_weights) <= 0:
@@ -450,13 +456,58 @@ class RenderParams:
             raise ValueError("blur_sigma_px and noise_std must be non-negative (noise_std: 3 values)")
 
 
-def random_render_params(rng: np.random.Generator, base: RenderParams | None = None) -> RenderParams:
-    """A randomised copy of ``base``, around the measured Mini (for dataset generation)."""
+#: Render-parameter distributions of :func:`random_render_params`: "mini" around the measured
+#: Mini (the held-out test split's, Table I's), "wide" the domain randomisation NNaLF trains on.
+DOMAINS = ("mini", "wide")
+
+
+def random_render_params(
+    rng: np.random.Generator, base: RenderParams | None = None, domain: str = "mini"
+) -> RenderParams:
+    """A randomised copy of ``base`` (for dataset generation).
+
+    ``domain="mini"``: around the measured Mini (the draws, and so every dataset made with them,
+    are those of the first version). ``"wide"``: domain randomisation for training a segmenter
+    that must hold on another Mini, gel or lighting than the one measured: lights +-0.35 rad in
+    azimuth, +-0.15 rad in elevation and +-0.2 in each colour response, ambient +-40 %, exposure
+    0.7-1.35, channel gains +-15 % (the gel's tint), the vignetting's centre +-0.15, 0-300 specks,
+    a gel grain of 0-3 levels at 0.7-3 px, gel response scales +-35 % and weights +-30 %, cliff
+    drape slopes 1.2-3.5, blur 0.55-1.4 px (less aliases a sharp crest) and noise 0.5-1.8 times
+    the measured (+-15 % a channel).
+    """
+    if domain not in DOMAINS:
+        raise ValueError(f"domain must be one of {DOMAINS}, got {domain!r}")
     p = base or RenderParams()
 
     def jitter(vals: Sequence[float], scale: float) -> tuple[float, ...]:
         return tuple(float(x) * float(rng.uniform(1 - scale, 1 + scale)) for x in vals)
 
+    if domain == "wide":
+        az = tuple(float(a + rng.uniform(-0.35, 0.35)) for a in p.light_azimuth)
+        el = tuple(float(np.clip(e + rng.uniform(-0.15, 0.15), 0.1, 1.4)) for e in p.light_elevation)
+        rgb = tuple(
+            tuple(float(np.clip(c + rng.uniform(-0.2, 0.2), 0.0, 1.6)) for c in lc) for lc in p.light_rgb
+        )
+        noise_scale = float(rng.uniform(0.5, 1.8))
+        return replace(
+            p,
+            light_azimuth=az,  # type: ignore[arg-type]
+            light_elevation=el,  # type: ignore[arg-type]
+            light_rgb=rgb,
+            ambient=jitter(p.ambient, 0.4),  # type: ignore[arg-type]
+            background_gain=float(p.background_gain * rng.uniform(0.7, 1.35)),
+            background_channel_gain=jitter(p.background_channel_gain, 0.15),  # type: ignore[arg-type]
+            background_shift=(float(rng.uniform(-0.15, 0.15)), float(rng.uniform(-0.15, 0.15))),
+            n_specks=int(rng.integers(0, 301)),
+            background_texture=float(rng.uniform(0.0, 3.0)),
+            background_texture_sigma_px=float(rng.uniform(0.7, 3.0)),
+            gel_sigmas_px=jitter(p.gel_sigmas_px, 0.35),
+            gel_weights=jitter(p.gel_weights, 0.3),
+            bulge=float(np.clip(p.bulge * rng.uniform(0.0, 2.0), 0.0, 0.5)),
+            max_gel_slope=float(rng.uniform(1.2, 3.5)),
+            blur_sigma_px=float(p.blur_sigma_px * rng.uniform(0.8, 2.0)),
+            noise_std=jitter([noise_scale * x for x in p.noise_std], 0.15),  # type: ignore[arg-type]
+        )
     az = tuple(float(a + rng.uniform(-0.15, 0.15)) for a in p.light_azimuth)
     el = tuple(float(np.clip(e + rng.uniform(-0.08, 0.08), 0.1, 1.4)) for e in p.light_elevation)
     rgb = tuple(
@@ -509,6 +560,16 @@ def background_from_params(
                 cv2.circle(specks, centre, int(rng.integers(1, 3)), float(-rng.uniform(15, 40)), -1)
         specks = cv2.GaussianBlur(specks, (0, 0), 0.6)
         bg += specks[..., None]
+    # The gel's grain: a smooth random field, the same in every channel (drawn only when asked
+    # for, so that the default draws, and the datasets made with them, stay as they were).
+    if params.background_texture > 0.0:
+        grain = cv2.GaussianBlur(
+            rng.standard_normal((k.height, k.width), dtype=np.float32),
+            (0, 0),
+            params.background_texture_sigma_px,
+        )
+        grain *= np.float32(params.background_texture / max(float(grain.std()), 1e-6))
+        bg += grain[..., None]
     return np.clip(bg, 1.0, 255.0).astype(np.float32)
 
 
