@@ -31,13 +31,21 @@ class RunSpec:
     trials: int | None = None  # None: the scenario's
 
 
-def _run(spec: RunSpec, out: Path) -> dict:
-    """One `vbt run` (in a worker process): its summary, with figures under out/runs/."""
+def _run(spec: RunSpec, out: Path, measurement_model: str | None = None) -> dict:
+    """One `vbt run` (in a worker process): its summary, with figures under out/runs/;
+    ``measurement_model`` ("measured" or "white") replaces the scenarios' own."""
+    from services.graph import FEATURE_GRAPH, load_graph
     from services.tools.figures import write_trial_figures
     from services.tools.run import run_trials, summary_json
 
+    graph = None
+    if measurement_model is not None:
+        base = load_graph(FEATURE_GRAPH)
+        graph = base.model_copy(
+            update={"features": base.features.model_copy(update={"measurement_model": measurement_model})}
+        )
     results = run_trials(
-        spec.scenario, spec.controller, spec.trials, spec.vmax, EVALUATION_SEED, progress=False
+        spec.scenario, spec.controller, spec.trials, spec.vmax, EVALUATION_SEED, progress=False, graph=graph
     )
     summary = summary_json(results)
     speed = f"{summary['vmax'] * 100:.2f}".rstrip("0").rstrip(".")
@@ -50,10 +58,12 @@ def _run(spec: RunSpec, out: Path) -> dict:
     return summary
 
 
-def run_all(specs: list[RunSpec], out: Path, workers: int | None = None) -> list[dict]:
+def run_all(
+    specs: list[RunSpec], out: Path, workers: int | None = None, measurement_model: str | None = None
+) -> list[dict]:
     workers = workers or min(len(specs), os.cpu_count() or 1)
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(_run, specs, [out] * len(specs)))
+        return list(pool.map(_run, specs, [out] * len(specs), [measurement_model] * len(specs)))
 
 
 def _fmt(value: float | None, scale: float = 1.0, digits: int = 2) -> str:
@@ -203,7 +213,11 @@ EXPERIMENTS: dict[str, Experiment] = {
 
 
 def run_experiments(
-    names: list[str], out: Path, workers: int | None = None, tables_only: bool = False
+    names: list[str],
+    out: Path,
+    workers: int | None = None,
+    tables_only: bool = False,
+    measurement_model: str | None = None,
 ) -> Path:
     """Run the named experiments (or, with tables_only, re-read their saved runs) and write the
     tables; results.md then gathers every experiment's table found in out."""
@@ -216,7 +230,7 @@ def run_experiments(
                 raise FileNotFoundError(f"{saved}: no saved runs of {name}; run it first")
             summaries = json.loads(saved.read_text())["runs"]
         else:
-            summaries = run_all(list(experiment.runs), out, workers)
+            summaries = run_all(list(experiment.runs), out, workers, measurement_model)
         data, table = experiment.table(summaries)
         saved.write_text(json.dumps(data, indent=2))
         (out / f"{name}.md").write_text(table + "\n")
@@ -238,7 +252,9 @@ def cmd_experiments(args: argparse.Namespace) -> int:
         print(f"vbt experiments: unknown {unknown}; valid: {', '.join(EXPERIMENTS)}", file=sys.stderr)
         return 2
     try:
-        results = run_experiments(names, Path(args.out), args.workers, tables_only=args.tables_only)
+        results = run_experiments(
+            names, Path(args.out), args.workers, args.tables_only, args.measurement_model
+        )
     except FileNotFoundError as error:
         print(f"vbt experiments: {error}", file=sys.stderr)
         return 2
@@ -255,5 +271,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     experiments.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     experiments.add_argument(
         "--tables-only", action="store_true", help="rewrite the tables from the runs saved in --out"
+    )
+    experiments.add_argument(
+        "--measurement-model",
+        choices=("measured", "white"),
+        default=None,
+        help="the simulated features' errors: NNaLF's measured ones (the default of the scenarios) "
+        "or the paper's white noise",
     )
     experiments.set_defaults(func=cmd_experiments)
