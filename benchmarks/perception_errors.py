@@ -1,4 +1,4 @@
-"""The segmenter's (NNaLF's) errors on rendered frames along closed-loop trajectories, and the measurement model fitted to them.
+"""The segmenter's errors on rendered frames along closed-loop trajectories, and the model fitted to them.
 
 1. **Trajectories.** Each scenario's trials run closed loop at feature level (`vbt run`'s graph,
    VBT-MPC with its tuned gains, evaluation seed 0, the paper's white measurement noise so that the
