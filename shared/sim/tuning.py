@@ -22,7 +22,7 @@ from shared.tactile_model import FEATURE_NAMES
 
 # The paper's RMSE on the printed S (section V.C), the yardstick of the feature errors.
 PAPER_RMSE = {"r": 0.48e-3, "beta": 0.046, "alpha": 0.030, "delta": 0.20e-3}
-GAIN_RANGE = (0.1, 100.0)  # multipliers of each controller's nominal gains, log-uniform
+GAIN_RANGE = (0.1, 1000.0)  # multipliers of each controller's nominal gains, log-uniform
 # The tuning trials: (scenario, trial numbers); seeds are TUNING_SEED, apart from evaluation seeds.
 TUNING_TRIALS = (("straight-edge", (1,)), ("s-shape", (1, 2)), ("corner", (1,)))
 TUNING_SEED = 1000
