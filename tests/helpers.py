@@ -1,14 +1,19 @@
-"""What the tests over Zenoh share: free ports, unique robot names, waiting, nodes in threads."""
+"""What the tests share: free ports, unique robot names, waiting, nodes in threads, and the
+benchmark scripts loaded as modules (for their smoke tests)."""
 
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import itertools
 import os
 import socket
+import sys
 import threading
 import time
+import types
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 import zenoh
 
@@ -18,6 +23,17 @@ from shared.pipeline.node import Node
 from shared.pipeline.zenoh_executor import run_node
 
 _robots = itertools.count()
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str) -> types.ModuleType:
+    """``benchmarks/NAME.py`` as the module ``NAME`` (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def free_port() -> int:

@@ -20,6 +20,7 @@ from shared.sim.measurement_sim import (
 from shared.sim.scenarios import MeasurementConfig
 from shared.sim.touch_world import TouchReading
 from shared.tactile_model import TactileModel
+from tests.helpers import load_benchmark
 
 # The measurement noise the EKF assumes (EKFConfig: the paper's Table I, and its depth noise).
 FILTER_NOISE = {"offset_px": 10.4, "orientation_rad": 0.034, "depth_m": 5e-5}
@@ -292,14 +293,9 @@ def test_a_run_of_rejected_frames_is_no_fresh_contact_for_the_safety_monitor(mod
 def test_the_measurement_benchmark_measures_and_fits_in_one_command(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import importlib.util
     import json
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "perception_errors.py"
-    spec = importlib.util.spec_from_file_location("perception_errors", path)
-    assert spec is not None and spec.loader is not None
-    benchmark = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(benchmark)
+    benchmark = load_benchmark("perception_errors")
     out = tmp_path / "fit.toml"
     # A smoke run: the first 40 frames of the 60-degree corner scenario (rendered, NNaLF, fitted).
     assert benchmark.main(["--scenarios", "corner", "--max-frames", "40", "--out", str(out)]) == 0

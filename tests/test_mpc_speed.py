@@ -2,29 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
-import types
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def load_benchmark() -> types.ModuleType:
-    spec = importlib.util.spec_from_file_location("mpc_speed", ROOT / "benchmarks" / "mpc_speed.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["mpc_speed"] = module
-    spec.loader.exec_module(module)
-    return module
+from tests.helpers import load_benchmark
 
 
 def test_the_benchmark_times_every_node_and_each_variant(capsys: pytest.CaptureFixture[str]) -> None:
-    benchmark = load_benchmark()
+    benchmark = load_benchmark("mpc_speed")
     benchmark.main(["--no-ipopt", "--repeats", "1", "--seconds", "1.5", "--noise", "white"])
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     per_step = result["closed_loop_ms_per_step"]

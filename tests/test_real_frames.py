@@ -8,16 +8,15 @@ reconstructed from RGB, an independent reading of the same frames.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
-import types
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+
+from tests.helpers import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data" / "gelsight-mini-real"
@@ -33,17 +32,8 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def load_benchmark() -> types.ModuleType:
-    spec = importlib.util.spec_from_file_location("real_frames", ROOT / "benchmarks" / "real_frames.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["real_frames"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_every_frame_is_labelled_in_the_extractors_convention() -> None:
-    bench = load_benchmark()
+    bench = load_benchmark("real_frames")
     labels = bench.load_labels(DATA)
     assert sorted(labels) == FRAMES
     for name, line in labels.items():
@@ -61,7 +51,7 @@ def test_labels_agree_with_the_crest_of_the_depth_from_rgb() -> None:
     from shared.perception.depth_from_rgb import depth_from_rgb
     from shared.perception.lines import fit_line_weighted, orientation_error_rad
 
-    labels = load_benchmark().load_labels(DATA)
+    labels = load_benchmark("real_frames").load_labels(DATA)
     background = read_rgb(DATA / "background.png")
     model = load_colour_model()
     for name, line in labels.items():
@@ -82,7 +72,7 @@ def test_labels_agree_with_the_crest_of_the_depth_from_rgb() -> None:
 
 
 def test_shipped_nnalf_meets_table_one_on_the_real_frames(capsys: pytest.CaptureFixture[str]) -> None:
-    bench = load_benchmark()
+    bench = load_benchmark("real_frames")
     assert bench.main(["--methods", "nnalf"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["methods"]["nnalf"]
     assert result["missed"] == 0 and not result["contact_on_background"]
@@ -91,7 +81,7 @@ def test_shipped_nnalf_meets_table_one_on_the_real_frames(capsys: pytest.Capture
 
 
 def test_benchmark_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    bench = load_benchmark()
+    bench = load_benchmark("real_frames")
     assert bench.main(["--data", str(tmp_path), "--methods", "ealf"]) == 2
     assert "labels" in capsys.readouterr().err
     assert bench.main(["--methods", "ealf", "--weights", str(tmp_path / "none.pt")]) == 2

@@ -3,28 +3,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-import types
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def load_sweep() -> types.ModuleType:
-    spec = importlib.util.spec_from_file_location("speed_sweep", ROOT / "benchmarks" / "speed_sweep.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["speed_sweep"] = module
-    spec.loader.exec_module(module)
-    return module
+from tests.helpers import load_benchmark
 
 
 def test_the_sweep_reports_the_fastest_speeds_as_one_line_of_json(capsys: pytest.CaptureFixture[str]) -> None:
-    sweep = load_sweep()
+    sweep = load_benchmark("speed_sweep")
     args = ["--scenarios", "straight-edge", "square", "--controllers", "vbt-mpc", "--speeds", "0.005"]
     assert sweep.main([*args, "--trials", "1", "--workers", "2"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
@@ -39,7 +26,7 @@ def test_the_sweep_reports_the_fastest_speeds_as_one_line_of_json(capsys: pytest
 
 
 def test_the_sharpest_corner_is_the_last_of_an_unbroken_run_of_completed_ones() -> None:
-    sweep = load_sweep()
+    sweep = load_benchmark("speed_sweep")
 
     def summary(controller: str, angle: float, completed: bool) -> dict:
         return {
@@ -54,7 +41,7 @@ def test_the_sharpest_corner_is_the_last_of_an_unbroken_run_of_completed_ones() 
 
 
 def test_bad_arguments_are_clear_errors(capsys: pytest.CaptureFixture[str]) -> None:
-    sweep = load_sweep()
+    sweep = load_benchmark("speed_sweep")
     with pytest.raises(SystemExit) as exit_info:
         sweep.main(["--speeds", "0"])
     assert exit_info.value.code == 2 and "positive" in capsys.readouterr().err
