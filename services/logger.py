@@ -34,7 +34,7 @@ one), for the Foxglove app to connect to while the pipeline runs; stopped when t
 A server that cannot start (the port in use) is an error in health; the recording goes on.
 
 Speed: the file is written by ``shared/mcap_writer.py`` (what ``mcap``'s Writer writes, byte for
-byte, at a fraction of its cost per message); a logger process keeps frame-sized buffers in its
+byte, at about 0.6 of its cost per message); a logger process keeps frame-sized buffers in its
 heap (``keep_large_buffers``: glibc otherwise maps and faults in every one afresh) and stores a
 chunk that is mostly sensor noise, which LZ4 cannot shrink, in LZ4's uncompressed blocks
 (``adaptive_lz4``); its executor wakes for batches of samples, not for each;

@@ -1,14 +1,15 @@
-"""A lean MCAP writer for the logger: the file that ``mcap``'s ``Writer`` writes, at a fraction of
-its cost per message.
+"""A lean MCAP writer for the logger: the file that ``mcap``'s ``Writer`` writes, at about 0.6 of
+its cost per message (``benchmarks/mcap_writer_speed.py``: 3.5 against 5.6 us).
 
 ``mcap.writer.Writer`` builds each message record field by field in a ``BytesIO`` (a dataclass,
 a dozen calls and struct packs, a seek back for the length) and copies every chunk three times
-on its way to the file; at a logger's ~600 records a second that was a quarter of its CPU. Here
+on its way to the file; at a logger's ~600 records a second that was a quarter of its Python work
+(profiled in one process). Here
 a message is one ``struct.pack`` and one append to the open chunk's ``bytearray``, a chunk goes to
 the stream as its header and its (compressed) records, and each message index is one pack. The
 layout is ``Writer``'s exactly (what it writes with ``chunk_size`` never reached, ``flush()``
 ending a chunk, every index, statistics and summary offsets, chunk CRCs, no data-section CRC):
-``tests/test_logger.py`` compares the two byte for byte. The rarer records (header, schemas,
+``tests/test_mcap_writer.py`` compares the two byte for byte. The rarer records (header, schemas,
 channels, metadata, the summary) are ``mcap``'s own record classes.
 
 Writes to a binary stream it is given; it opens no file.
