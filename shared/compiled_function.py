@@ -25,7 +25,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from shared.controllers.codegen import DEFAULT_FLAGS, _build, cache_dir, report_once
+from shared.controllers.codegen import DEFAULT_FLAGS, build_library, cache_dir, report_once
 
 _Doubles = ctypes.POINTER(ctypes.c_double)
 _Pointers = ctypes.POINTER(_Doubles)
@@ -49,7 +49,7 @@ def compile_library(
     if not library.exists():
         try:
             library.parent.mkdir(parents=True, exist_ok=True)
-            _build(source, command, [], library)
+            build_library(source, command, [], library)
         except (OSError, subprocess.SubprocessError) as exc:
             lines = str(exc).strip().splitlines()
             reason = lines[-1] if lines else repr(exc)

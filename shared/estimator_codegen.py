@@ -11,14 +11,8 @@ replacement of the method (~30 us), or None where no compiler is found.
 
 The results equal the interpreted step's to rounding (the sums run in another order);
 ``tests/test_estimator_codegen.py`` checks it on random states, so that a change of
-``_propagate`` that is not mirrored here fails there. ``FeatureEKF`` uses it with, at the end of
-its ``__init__``::
-
-    from shared.estimator_codegen import compiled_propagate  # here: it imports shared.estimator
-
-    fast = compiled_propagate(self)
-    if fast is not None:
-        self._propagate = fast  # type: ignore[method-assign]
+``_propagate`` that is not mirrored here fails there. ``FeatureEKF`` puts it in place of
+its ``_propagate`` when ``EKFConfig.codegen`` is true (the default).
 """
 
 from __future__ import annotations

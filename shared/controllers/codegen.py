@@ -82,7 +82,7 @@ def compile_functions(
     if not library.exists():
         try:
             directory.mkdir(parents=True, exist_ok=True)
-            _build(source, command, list(libraries), library)
+            build_library(source, command, list(libraries), library)
         except (OSError, subprocess.SubprocessError) as exc:
             _failed.add(library)
             lines = str(exc).strip().splitlines()
@@ -98,7 +98,7 @@ def compile_functions(
         return None
 
 
-def _build(source: str, command: list[str], libraries: list[str], library: Path) -> None:
+def build_library(source: str, command: list[str], libraries: list[str], library: Path) -> None:
     """Compile in a private temporary folder, then move the library into place atomically, so
     that processes building the same controller at once never load a half-written file."""
     with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
