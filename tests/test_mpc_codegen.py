@@ -107,13 +107,13 @@ def test_a_failing_qp_is_a_controller_error_on_both_paths() -> None:
 def test_compiled_libraries_are_cached(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv(codegen.CACHE_ENV, str(tmp_path))
     builds: list[Path] = []
-    build = codegen._build
+    build = codegen.build_library
 
     def counting_build(source: str, command: list[str], libraries: list[str], library: Path) -> None:
         builds.append(library)
         build(source, command, libraries, library)
 
-    monkeypatch.setattr(codegen, "_build", counting_build)
+    monkeypatch.setattr(codegen, "build_library", counting_build)
     x = ca.SX.sym("x", 2)
     square = ca.Function("vbt_test_square", [x], [x**2 + 1])
     for _ in range(2):
