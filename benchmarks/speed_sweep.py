@@ -38,8 +38,8 @@ sys.path.insert(0, str(REPO))
 from services.tools.experiments import CONTROLLERS, RunSpec, _meets_paper, run_all  # noqa: E402
 
 SPEEDS = {  # v_max grids [m/s]
-    "s-shape": (0.01, 0.013, 0.015, 0.02, 0.03),
-    "hexagon": (0.004, 0.005, 0.006, 0.008, 0.01),
+    "s-shape": (0.01, 0.015, 0.02, 0.025, 0.03),
+    "hexagon": (0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05),
     "square": (0.003, 0.005, 0.008, 0.01),
 }
 CORNER_SPEED = 0.005  # [m/s] the one-corner scenarios' speed when no --speeds are given

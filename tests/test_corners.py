@@ -14,7 +14,13 @@ import pytest
 from services.graph import FEATURE_GRAPH, load_graph
 from services.tools.run import run_trial, trial_graph
 from shared.controllers import CONTROLLERS, make_controller
-from shared.controllers.corner import CornerObservation
+from shared.controllers.corner import (
+    CornerConfig,
+    CornerObservation,
+    TrackedCorner,
+    chord_features,
+    chord_guidance,
+)
 from shared.messages import ContourMeasurement, FeatureEstimate, Header, decode, encode
 from shared.perception.lines import corner_to_features, find_corner
 from shared.perception.render import TactileRenderer
@@ -233,3 +239,92 @@ def test_it_turns_in_place_and_without_corner_handling_the_corner_is_lost(tmp_pa
     assert runs[True].metrics.completed and runs[True].metrics.path_error_rms_m < 0.5e-3
     assert turned_in_place(runs[True].series["twist"])
     assert not runs[False].metrics.completed
+
+
+def tracked_from_reading(world: TouchWorld, corner: object) -> TrackedCorner:
+    """A measured corner (the touch world's, exact) as the controllers track it, in C."""
+    k = world.model.intrinsics
+    u, v, Z, turn, heading = corner.as_array()  # type: ignore[attr-defined]
+    return TrackedCorner((u - k.cx) * Z / k.f, (v - k.cy) * Z / k.f, Z, turn, heading)
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, -20.0])
+def test_the_corner_model_gives_the_chord_the_columns_see(model: TactileModel, yaw_deg: float) -> None:
+    """At the hexagon's first corner (arc 15 mm, a 60-degree left turn), from the vertex ahead of
+    the column ahead to past the column behind: the corner model's r and beta are the true
+    features (the chord between the two crossings), and its rows the true points' rows, wherever
+    both crossings lie inside the image."""
+    world = TouchWorld(load_scenario("hexagon").build_object(), model)
+    k = model.intrinsics
+    base = world.sensor_pose_for_features(0.008, np.array([0.0003, 0.05, 0.0, 0.020]))
+    c, s_ = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    base[:3, :3] = base[:3, :3] @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+    seen = 0
+    for ahead in np.linspace(0.0065, -0.0035, 21):  # the vertex's distance ahead of the gel centre
+        T = base.copy()
+        T[:3, 3] += base[:3, 0] * (0.007 - ahead)
+        reading = world.sense(T)
+        if reading.corner is None or not reading.contact or reading.extrapolated:
+            continue  # (extrapolated: the outgoing edge crosses the column ahead outside the image)
+        tracked = tracked_from_reading(world, reading.corner)
+        columns_x = tuple((u - k.cx) * tracked.Z / k.f for u in k.columns)
+        y1, y2, r, beta = chord_features(tracked, columns_x)  # type: ignore[misc]
+        assert beta == pytest.approx(reading.xi[1], abs=5e-3), ahead
+        assert r == pytest.approx(reading.xi[0], abs=3e-5), ahead
+        assert k.f * y1 / reading.s1[2] + k.cy == pytest.approx(reading.s1[1], abs=1.0)
+        assert k.f * y2 / reading.s2[2] + k.cy == pytest.approx(reading.s2[1], abs=1.0)
+        seen += 1
+    assert seen >= 10
+
+
+def test_a_gentle_corner_caps_the_speed_and_turns_the_sensor_ahead_of_the_chord(model: TactileModel) -> None:
+    """The vertex of a 60-degree left turn just inside the column ahead: the chord turns fastest
+    there (0.19 rad/mm), so v_xd is capped to about chord_rate / 0.19 rad/mm; the chord it will
+    see is an equivalent curvature of the turn's sign (dbeta/dt = v_x kappa < 0); every
+    controller turns left (w_z < 0) before the estimate shows any beta error, and none does
+    with the gentle corners off."""
+    x = model.state_from_points(*model.points_on_columns(np.array([0.0, 0.0, 0.0, 0.020])))
+    k = model.intrinsics
+    turn = -math.pi / 3
+    cc = CornerConfig()
+    columns_x = tuple((u - k.cx) * 0.02 / k.f for u in k.columns)
+    weight, kappa, cap = chord_guidance(TrackedCorner(4.3e-3, 0.0, 0.02, turn, turn), columns_x, 0.01, cc)  # type: ignore[misc]
+    assert weight == 1.0 and kappa < -100.0 and cap == pytest.approx(cc.chord_rate / 0.19e3, rel=0.1)
+    far = chord_guidance(TrackedCorner(9e-3, 0.0, 0.02, turn, turn), columns_x, 0.01, cc)
+    assert far == (0.0, 0.0, math.inf)  # nothing turns within reach: the law alone
+    vertex_u = k.cx + 4.3e-3 * k.f / 0.02
+    for name in CONTROLLERS:
+        for gentle in (True, False):
+            controller = make_controller(name, model, vmax=0.01, corners={"gentle": gentle})
+            controller.step(0.0, x)
+            out = controller.step(
+                0.02, x, corner=CornerObservation(np.array([vertex_u, k.cy, 0.02, turn, turn]), 0.02)
+            )
+            assert out.ok, name
+            if gentle:
+                assert out.forward_speed_desired == pytest.approx(cap, rel=0.05), name
+                assert out.twist[5] < -0.05, name
+            else:
+                assert out.forward_speed_desired == pytest.approx(0.01, rel=0.02), name
+                assert abs(out.twist[5]) < 0.02, name
+
+
+def test_the_hexagon_corner_at_1_cm_per_s_within_the_papers_beta_rmse(tmp_path: Path) -> None:
+    """One hexagon corner (the `corner` scenario) at 1 cm/s with VBT-MPC: within the paper's beta
+    RMSE (0.046 rad) with the gentle corners' handling, well outside it without."""
+    rmse = {}
+    for gentle in (True, False):
+        g = trial_graph(
+            load_graph(FEATURE_GRAPH),
+            "corner",
+            "vbt-mpc",
+            trial=1,
+            seed=0,
+            vmax=0.01,
+            controller_overrides={"corners": {"gentle": gentle}},
+        )
+        result = run_trial(g)
+        assert result.metrics.completed
+        rmse[gentle] = result.metrics.rmse
+    assert rmse[True]["beta"] < 0.035 and rmse[True]["r"] < 0.3e-3
+    assert rmse[False]["beta"] > 0.046

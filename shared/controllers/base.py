@@ -5,8 +5,9 @@ sensor camera, expressed in C, once a control period. ``Controller.step`` never 
 numbers: a NaN, a wrong shape or a solver failure gives a zero twist and a status saying why.
 Building a controller with a bad configuration raises ``ValueError``. Corners are handled here,
 the same for every controller: ``step`` caps the forward speed before a sharp corner's vertex and
-turns the sensor in place at it (shared/controllers/corner.py; docs/design.md, "Curves and
-corners").
+turns the sensor in place at it; at a gentle one (the hexagon's 60 degrees) it gives the law the
+corner model's chord instead of the lagging estimate, the chord's turn ahead as the curvature,
+and a speed cap (shared/controllers/corner.py; docs/design.md, "Curves and corners").
 """
 
 from __future__ import annotations
@@ -20,7 +21,15 @@ from typing import ClassVar
 
 import numpy as np
 
-from shared.controllers.corner import CornerConfig, CornerObservation, CornerTracker, turn_in_place_twist
+from shared.controllers.corner import (
+    CornerConfig,
+    CornerObservation,
+    CornerTracker,
+    TrackedCorner,
+    chord_features,
+    chord_guidance,
+    turn_in_place_twist,
+)
 from shared.tactile_model import N_INPUTS, N_STATES, S1, S2, XI, TactileModel
 
 TWIST_NAMES = ("v_x", "v_y", "v_z", "w_x", "w_y", "w_z")
@@ -251,7 +260,8 @@ class Controller(abc.ABC):
         self._last_twist = np.zeros(N_INPUTS)
         self._last_t: float | None = None
         k = model.intrinsics
-        self._corners = CornerTracker(k.f, k.cx, k.cy, self.config.corners.max_age_s)
+        cc = self.config.corners
+        self._corners = CornerTracker(k.f, k.cx, k.cy, cc.max_age_s, cc.observation_gain, cc.min_turn_rad)
         self.turning = False  # turning in place at a corner's vertex
 
     @property
@@ -336,6 +346,13 @@ class Controller(abc.ABC):
             elif self.turning:  # the corner was lost from view while turning
                 self.turning = False
                 self._forget_memory()
+            if (
+                cc.gentle
+                and tracked is not None
+                and not self.turning
+                and cc.gentle_min_turn_rad <= abs(tracked.turn) < cc.min_turn_rad
+            ):
+                state, curvature, v_xd = self._gentle_corner(tracked, state, curvature, v_xd)
         try:
             twist, predicted = self._control(t, state, v_xd, curvature)
         except (ControllerError, RuntimeError, np.linalg.LinAlgError, FloatingPointError):
@@ -344,6 +361,34 @@ class Controller(abc.ABC):
         if twist.shape != (N_INPUTS,) or not np.all(np.isfinite(twist)):
             return self._finish(None, ControlStatus.SOLVER_FAILURE, start, v_xd, None)
         return self._finish(twist, ControlStatus.OK, start, v_xd, predicted)
+
+    def _gentle_corner(
+        self, corner: TrackedCorner, x: np.ndarray, curvature: float | None, v_xd: float
+    ) -> tuple[np.ndarray, float | None, float]:
+        """A gentle corner ahead or between the columns (corner.py, ``chord_guidance``): the
+        state with the corner model's chord blended in (the points' rows, r and beta), the
+        curvature with the chord's turn ahead, v_xd capped so that the chord turns no faster
+        than the controller can follow."""
+        k, cc = self.model.intrinsics, self.config.corners
+        columns_x = tuple((u - k.cx) * corner.Z / k.f for u in k.columns)
+        guidance = chord_guidance(corner, columns_x, float(self._last_twist[0]), cc)
+        if guidance is None:
+            return x, curvature, v_xd
+        weight, kappa, cap = guidance
+        v_xd = min(v_xd, max(cc.creep_mps, cap))
+        # The filter's curvature state learns the chord's turn as a curve and carries it past the
+        # corner: while a corner is in view the model's (straight edges) replaces it.
+        curvature = kappa
+        if weight > 0.0:
+            chord = chord_features(corner, columns_x)
+            if chord is not None:
+                x = x.copy()
+                y1, y2, r, beta = chord
+                x[1] += weight * (k.f * y1 / x[2] + k.cy - x[1])  # v1 at its own depth Z1
+                x[4] += weight * (k.f * y2 / x[5] + k.cy - x[4])
+                x[6] += weight * (r - x[6])
+                x[7] += weight * (beta - x[7])
+        return x, curvature, v_xd
 
     def _finish(
         self,

@@ -15,15 +15,23 @@ way (docs/design.md, "Curves and corners"), so that the comparison stays fair:
   the heading to zero, a small twist holds the vertex under the gel's centre and the depth at
   delta_d; the controller's law resumes, with fresh memory, when the heading is below ``exit_rad``.
 
-A corner that turns by less than ``min_turn_rad`` (the hexagon's 60 degrees) is left to the
-controller's law, and so is one the sensor has turned at, while it stays in view, or one whose
-outgoing edge lies within ``turned_rad`` of the sensor's x axis already. The vertex is a
-point fixed on the object: between frames it is carried along with the twist sent
-(``CornerTracker``).
+A corner that turns by less than ``min_turn_rad`` (the hexagon's 60 degrees) is followed by the
+controller's law without stopping, told what the features will do (``gentle``): while the vertex
+passes between the columns the features are the chord across it, which turns by the corner's
+whole turn over the columns' spacing (9 mm at delta 20 mm), fastest as the vertex passes the
+column ahead (0.19 rad/mm at 60 degrees: 1.9 rad/s at 1 cm/s, twice the w_z bound). The corner
+model (``chord_features``) gives that chord from the tracked corner at the control rate, without
+the filter's lag, and the law sees it in place of the estimate's r, beta and rows; its turn ahead
+is an equivalent curvature for the controllers that predict (``chord_guidance``), and v_xd is
+capped so that the chord turns no faster than ``chord_rate``. A sharp corner the sensor has
+turned at is left to the law while it stays in view, and so is one whose outgoing edge lies
+within ``turned_rad`` of the sensor's x axis already. The vertex is a point fixed on the object:
+between frames it is carried along with the twist sent (``CornerTracker``).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -33,7 +41,15 @@ import numpy as np
 # a polygon is centimetres away; a frame's vertex noise is a few pixels, 0.2 mm).
 SAME_CORNER_M = 3e-3
 
-__all__ = ["CornerConfig", "CornerObservation", "CornerTracker", "TrackedCorner", "turn_in_place_twist"]
+__all__ = [
+    "CornerConfig",
+    "CornerObservation",
+    "CornerTracker",
+    "TrackedCorner",
+    "chord_features",
+    "chord_guidance",
+    "turn_in_place_twist",
+]
 
 
 @dataclass(frozen=True)
@@ -54,10 +70,26 @@ class CornerConfig:
     # sensor is on the outgoing edge already, whatever its tracking says.
     turned_rad: float = 0.3
     max_age_s: float = 1.0  # a corner not seen again for this long is forgotten
+    # Gentle corners (turning by less than min_turn_rad, more than gentle_min_turn_rad): the law
+    # follows them, told what the features will do. While the vertex passes between the columns
+    # the features are the chord across it; the corner model (``chord_features``) gives that chord
+    # from the tracked corner at the control rate, without the filter's lag, blended in over
+    # ``chord_blend_m`` on either side of the columns. Its rotation as the sensor advances is an
+    # equivalent curvature (averaged over what the sensor covers in ``lookahead_s``) for the
+    # controllers that predict, and v_xd is capped so that the chord turns at most ``chord_rate``.
+    gentle: bool = True  # False: gentle corners are left to the law alone, as before
+    gentle_min_turn_rad: float = 0.3
+    chord_blend_m: float = 2.0e-3
+    lookahead_s: float = 0.25
+    chord_rate: float = 0.7  # [rad/s]
+    # Each observation of the same gentle corner is blended into the tracked one with this weight
+    # (the vertex is fixed on the object, its turn too: averaging lowers a frame's noise).
+    observation_gain: float = 0.4
 
     def __post_init__(self) -> None:
-        if not isinstance(self.enabled, bool):
-            raise ValueError(f"corner enabled must be a bool, got {self.enabled!r}")
+        for name in ("enabled", "gentle"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"corner {name} must be a bool, got {getattr(self, name)!r}")
         for name in (
             "min_turn_rad",
             "approach_gain",
@@ -70,10 +102,17 @@ class CornerConfig:
             "exit_rad",
             "turned_rad",
             "max_age_s",
+            "gentle_min_turn_rad",
+            "chord_blend_m",
+            "lookahead_s",
+            "chord_rate",
+            "observation_gain",
         ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"corner {name} must be positive, got {value!r}")
+        if self.observation_gain > 1.0:
+            raise ValueError(f"corner observation_gain must be in (0, 1], got {self.observation_gain!r}")
         if not self.exit_rad < self.turned_rad < self.min_turn_rad < math.pi:
             raise ValueError(
                 f"corner exit_rad {self.exit_rad} < turned_rad {self.turned_rad} < min_turn_rad"
@@ -110,9 +149,15 @@ def _wrap(a: float) -> float:
 class CornerTracker:
     """The newest corner seen, carried to the present with the twist the sensor moved with."""
 
-    def __init__(self, f: float, cx: float, cy: float, max_age_s: float) -> None:
+    def __init__(
+        self, f: float, cx: float, cy: float, max_age_s: float, gain: float = 1.0, gain_below_rad: float = 0.0
+    ) -> None:
         self._f, self._cx, self._cy = f, cx, cy
         self.max_age_s = max_age_s
+        # The weight of a new observation of the same corner turning by less than gain_below_rad
+        # (a gentle one); the newest alone otherwise (a sharp corner's turn in place acts on it).
+        self.gain = gain
+        self.gain_below_rad = gain_below_rad
         self._p: np.ndarray | None = None  # vertex (X, Y, Z) in C [m]
         self._turn = 0.0
         self._heading = 0.0
@@ -147,15 +192,21 @@ class CornerTracker:
         self._t = t
         if observation is not None and observation.capture_t > self._seen_t:
             u, v, Z, turn, heading = (float(a) for a in observation.values)
-            previous = self._p
+            previous = (self._p, self._turn, self._heading)
             self._p = np.array([(u - self._cx) * Z / self._f, (v - self._cy) * Z / self._f, Z])
             self._turn, self._heading = turn, heading
             self._seen_t = observation.capture_t
             self._t = observation.capture_t
             self._move(t - observation.capture_t, twist)  # the frame is some tens of ms old
             self._t = t
-            if previous is None or np.linalg.norm(self._p[:2] - previous[:2]) > SAME_CORNER_M:
+            p_prev, turn_prev, heading_prev = previous
+            if p_prev is None or np.linalg.norm(self._p[:2] - p_prev[:2]) > SAME_CORNER_M:
                 self.done = False  # another corner
+            elif self.gain < 1.0 and abs(turn) < self.gain_below_rad:  # the same: average the two
+                g = self.gain
+                self._p = p_prev + g * (self._p - p_prev)
+                self._turn = turn_prev + g * _wrap(self._turn - turn_prev)
+                self._heading = _wrap(heading_prev + g * _wrap(self._heading - heading_prev))
         if self._p is None or t - self._seen_t > self.max_age_s:
             self._p = None
             self.done = False
@@ -182,3 +233,67 @@ def turn_in_place_twist(
     twist[2] = np.clip(k * (corner.Z - xi_desired[3]), -cap, cap)
     twist[5] = np.clip(config.turn_gain * corner.heading, -config.turn_rate, config.turn_rate)
     return twist
+
+
+def _chords(
+    corner: TrackedCorner, columns_x: tuple[float, float], advance: list[float]
+) -> list[tuple[float, float, float, float]] | None:
+    """(Y1, Y2, r, beta) of the chord once the sensor has advanced by each of ``advance`` [m]
+    along its x axis (see ``chord_features``); None where a column would cross neither edge.
+    Scalar code: for the twenty-odd chords a step, numpy's per-call cost would dominate."""
+    a_in, a_out = corner.heading - corner.turn, corner.heading
+    if min(math.cos(a_in), math.cos(a_out)) < 0.1:  # an edge along the columns (or backwards)
+        return None
+    t_in, t_out = math.tan(a_in), math.tan(a_out)
+    x1, x2 = columns_x
+    out = []
+    for d in advance:
+        vx = corner.X - d
+        y1 = corner.Y + (x1 - vx) * (t_in if x1 <= vx else t_out)
+        y2 = corner.Y + (x2 - vx) * (t_in if x2 <= vx else t_out)
+        beta = math.atan2(y2 - y1, x2 - x1)  # |beta| < pi/2: the columns lie apart along +X
+        out.append((y1, y2, -math.sin(beta) * x1 + math.cos(beta) * y1, beta))
+    return out
+
+
+def chord_features(corner: TrackedCorner, columns_x: tuple[float, float]) -> np.ndarray | None:
+    """The corner model: the rows Y1, Y2 [m] where the columns (at X = columns_x, s1's first, in
+    C's plane at the vertex depth) cross the corner's edges, and the chord's r [m] and beta [rad]
+    through them, as ``TactileModel.contour_features`` defines them: (Y1, Y2, r, beta). None
+    where a column crosses neither edge (an edge along the columns: too sharp for a chord).
+
+    The incoming edge runs from behind into the vertex along heading - turn, the outgoing edge
+    away from it along heading; a column behind the vertex crosses the incoming one, a column
+    ahead of it the outgoing one (a gentle corner's edges each cross a column's line once).
+    """
+    chords = _chords(corner, columns_x, [0.0])
+    return None if chords is None else np.array(chords[0])
+
+
+def chord_guidance(
+    corner: TrackedCorner, columns_x: tuple[float, float], speed: float, config: CornerConfig
+) -> tuple[float, float, float] | None:
+    """(weight, equivalent curvature [1/m], speed cap [m/s]) of a gentle corner (see
+    ``CornerConfig``); None where the corner model has no chord.
+
+    weight: 1 while the vertex lies between the columns, falling to 0 over ``chord_blend_m``
+    outside them. Curvature: the chord's beta changes by d(beta)/dX_v as the vertex moves by
+    dX_v = -v_x dt, i.e. like a contour of curvature kappa = -d(beta)/dX_v under the sensor (the
+    tactile model's dbeta/dt = v_x kappa - w_z), averaged over the next ``lookahead_s`` at ``speed``.
+    Cap: the speed at which the chord turns at ``chord_rate`` where it turns fastest within that
+    distance and the next millimetre.
+    """
+    step = 0.2e-3
+    n_avg = max(1, math.ceil(max(speed, 0.0) * config.lookahead_s / step))
+    n_all = n_avg + math.ceil(1e-3 / step)
+    chords = _chords(corner, columns_x, [step * j for j in range(n_all + 1)])
+    if chords is None:
+        return None
+    x1, x2 = min(columns_x), max(columns_x)
+    outside = max(corner.X - x2, x1 - corner.X, 0.0)
+    weight = max(0.0, 1.0 - outside / config.chord_blend_m)
+    rates = [(b[3] - a[3]) / step for a, b in itertools.pairwise(chords)]  # kappa [1/m]
+    kappa = sum(rates[:n_avg]) / n_avg
+    steepest = max(abs(k) for k in rates)
+    cap = config.chord_rate / steepest if steepest > 1e-9 else math.inf
+    return weight, kappa, cap
