@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> None:
     # trial in each variant, the order turned at each repeat so that a drift in the machine's load
     # hits every variant alike.
     names = list(VARIANTS) if args.variants else ["as is"]
-    if ekf_compiled_already():
+    if ekf_compiled_already() and "compiled EKF prediction" in names:
         names.remove("compiled EKF prediction")
     graphs = {name: make_graph(record=True) if name == RECORDED else graph for name in names}
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in names}

@@ -138,7 +138,9 @@ class BridgeNode(Node):
         if not self.connected:  # nothing reaches the arm; it was stopped when it was lost
             return [self._applied(now_ns, np.zeros(6), AppliedReason.STOPPED, message)]
         twist = self.bounds.clamp(message.twist)
-        if self.safety_stopped and np.any(twist != 0.0):
+        # Six numbers: compared in Python, several times cheaper than numpy's calls on them.
+        values = twist.tolist()
+        if self.safety_stopped and any(values):
             return [self._stop(now_ns, AppliedReason.STOPPED, message)]
         try:
             held = self.arm.send_twist(t, twist)
@@ -149,9 +151,10 @@ class BridgeNode(Node):
             return [self._stop(now_ns, AppliedReason.STOPPED, message)]
         if held is not None:  # the arm's own speed limits scaled it down
             twist = held
-        reason = AppliedReason.COMMAND if np.array_equal(twist, message.twist) else AppliedReason.CLAMPED
+            values = twist.tolist()
+        reason = AppliedReason.COMMAND if values == message.twist.tolist() else AppliedReason.CLAMPED
         self.last_command_t = t
-        self.moving = bool(np.any(twist != 0.0))
+        self.moving = any(values)
         if self.moving:
             self.refusal = None
         return [self._applied(now_ns, twist, reason, message)]

@@ -22,6 +22,7 @@ from pydantic import Field
 
 from shared.estimator import REASON_OUTLIER, EKFConfig, FeatureEKF
 from shared.kinematics import Gen3Kinematics
+from shared.kinematics_codegen import SensorKinematics
 from shared.messages import ContourMeasurement, FeatureEstimate, JointState, ServiceState
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output
@@ -51,7 +52,9 @@ class EstimatorNode(Node):
     }
     outputs: ClassVar[Mapping[str, Output]] = {"estimate": Output(FeatureEstimate)}
 
-    def __init__(self, config: EstimatorConfig, model: TactileModel, kinematics: Gen3Kinematics) -> None:
+    def __init__(
+        self, config: EstimatorConfig, model: TactileModel, kinematics: Gen3Kinematics | SensorKinematics
+    ) -> None:
         super().__init__(config.rate_hz, config.inputs)
         self.config = config
         self.ekf = FeatureEKF(model, config.ekf_config())
@@ -166,7 +169,7 @@ class EstimatorNode(Node):
 
 
 def build(graph: GraphConfig, model: TactileModel | None = None) -> EstimatorNode:
-    return EstimatorNode(graph.estimator, model or TactileModel(), Gen3Kinematics())
+    return EstimatorNode(graph.estimator, model or TactileModel(), SensorKinematics())
 
 
 def main(graph: GraphConfig) -> None:

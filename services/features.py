@@ -20,13 +20,14 @@ import numpy as np
 
 from shared.estimator import EKFConfig
 from shared.kinematics import Gen3Kinematics
+from shared.kinematics_codegen import SensorKinematics
 from shared.messages import ContourMeasurement, JointState, ServiceState
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output
 from shared.sim.corner_sim import measure_corner
 from shared.sim.measurement_sim import FeatureSensorSim, corner_arcs, nearest_corner
 from shared.sim.scenarios import MeasurementConfig
-from shared.sim.touch_world import TouchReading, TouchWorld
+from shared.sim.touch_world import TouchReading, TouchWorld, _contour_features
 from shared.tactile_model import TactileModel
 
 if TYPE_CHECKING:
@@ -56,7 +57,7 @@ class FeaturesNode(Node):
         world: TouchWorld,
         measurement: MeasurementConfig,
         rng: np.random.Generator,
-        kinematics: Gen3Kinematics,
+        kinematics: Gen3Kinematics | SensorKinematics,
     ) -> None:
         super().__init__(config.rate_hz or measurement.rate_hz, config.inputs)
         if config.measurement_model is not None:
@@ -112,7 +113,8 @@ class FeaturesNode(Node):
             theta = float(np.arctan2(m.y[4] - m.y[1], m.y[3] - m.y[0]))
             covariance = self.noise.measurement_covariance(self.model, theta)
             s1, s2 = m.y[:3], m.y[3:]
-            xi = self.model.contour_features(s1, s2)
+            k = self.model.intrinsics  # E in Python floats: a tenth of a CasADi call
+            xi = _contour_features(s1, s2, k.f, k.cx, k.cy)
         else:
             covariance = np.full((6, 6), np.nan)
             s1 = s2 = np.full(3, np.nan)
@@ -148,7 +150,7 @@ def build(graph: GraphConfig, model: TactileModel | None = None) -> FeaturesNode
     world = TouchWorld(scenario.build_object(), model or TactileModel())
     # Its own stream of random numbers, apart from the other simulated devices'.
     rng = np.random.default_rng([sim.seed, sim.trial, 1])
-    return FeaturesNode(graph.features, world, scenario.measurement, rng, Gen3Kinematics())
+    return FeaturesNode(graph.features, world, scenario.measurement, rng, SensorKinematics())
 
 
 def main(graph: GraphConfig) -> None:

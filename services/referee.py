@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import Field
 
 from shared.kinematics import Gen3Kinematics
+from shared.kinematics_codegen import SensorKinematics
 from shared.messages import (
     AppliedTwist,
     FeatureEstimate,
@@ -68,7 +69,7 @@ class RefereeNode(Node):
         self,
         config: RefereeConfig,
         world: TouchWorld,
-        kinematics: Gen3Kinematics,
+        kinematics: Gen3Kinematics | SensorKinematics,
         xi_desired: np.ndarray,
         max_duration_s: float,
     ) -> None:
@@ -283,7 +284,7 @@ def build(graph: GraphConfig, model: TactileModel | None = None) -> RefereeNode:
     sim = graph.require_simulation("the referee")
     scenario = sim.load_scenario()
     world = TouchWorld(scenario.build_object(), model or TactileModel())
-    return RefereeNode(graph.referee, world, Gen3Kinematics(), graph.xi_desired(), scenario.max_duration_s)
+    return RefereeNode(graph.referee, world, SensorKinematics(), graph.xi_desired(), scenario.max_duration_s)
 
 
 def main(graph: GraphConfig) -> None:

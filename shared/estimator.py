@@ -255,16 +255,20 @@ class EKFConfig:
 
     def measurement_covariance(self, model: TactileModel, theta: float = 0.0) -> np.ndarray:
         """R (6 x 6) for y = (u1, v1, Z1, u2, v2, Z2), the line at angle theta [rad] in the image."""
-        columns = np.array(model.intrinsics.columns, dtype=float)
-        lever = columns - columns.mean()  # [px] from the midpoint the line turns about
+        # In Python floats (the filter builds one at every correction; numpy's calls on a 2 x 2
+        # block cost ten times the arithmetic), the same operations in the same order as
+        # offset^2 sec^2 11^T + (orientation sec^2)^2 lever lever^T + v_point^2 I on the v's.
+        c1, c2 = (float(c) for c in model.intrinsics.columns)
+        middle = (c1 + c2) / 2.0
+        lever = (c1 - middle, c2 - middle)  # [px] from the midpoint the line turns about
         secant2 = 1.0 / math.cos(theta) ** 2
-        v = np.array([1, 4])
+        offset = self.meas_std_offset_px**2 * secant2
+        turn = (self.meas_std_orientation_rad * secant2) ** 2
+        point = self.meas_std_v_point_px**2
         R = np.zeros((N_MEASUREMENTS, N_MEASUREMENTS))
-        R[np.ix_(v, v)] = (
-            self.meas_std_offset_px**2 * secant2 * np.ones((2, 2))
-            + (self.meas_std_orientation_rad * secant2) ** 2 * np.outer(lever, lever)
-            + self.meas_std_v_point_px**2 * np.eye(2)
-        )
+        for a, i in ((0, 1), (1, 4)):
+            for b, j in ((0, 1), (1, 4)):
+                R[i, j] = offset + turn * (lever[a] * lever[b]) + (point if a == b else 0.0)
         R[0, 0] = R[3, 3] = self.meas_std_u_px**2
         R[2, 2] = R[5, 5] = self.meas_std_z_m**2
         return R
@@ -356,11 +360,15 @@ class FeatureEKF:
         _, dE_ds = self._features_fn(x[0:6])
         self._step_fn = ca.Function("ekf_step", [x, nu, dt], [x_next, A, A_curvature, B, dE_ds])
         if config.codegen:
-            from shared.estimator_codegen import compiled_propagate  # here: it imports this module
+            # Here: that module imports this one.
+            from shared.estimator_codegen import compiled_features, compiled_propagate
 
             fast = compiled_propagate(self)
             if fast is not None:
                 self._propagate = fast  # type: ignore[method-assign]
+            features = compiled_features(self)
+            if features is not None:
+                self._features = features  # type: ignore[method-assign]
 
         self._history = _History()
         self._counts = dict.fromkeys(REASONS, 0)

@@ -130,3 +130,33 @@ def compiled_propagate(ekf: FeatureEKF) -> Propagate | None:
         return x_next.ravel(), P_next
 
     return propagate
+
+
+# --- the features and their Jacobian (the correction's re-projection) --------------------------------
+
+Features = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+_FEATURES: dict[tuple[type, object], tuple[ca.Function, ctypes.CDLL] | None] = {}
+
+
+def compiled_features(ekf: FeatureEKF) -> Features | None:
+    """A replacement of ``ekf._features`` (xi = E(s1, s2) and dE/ds, which each correction
+    re-projects onto: ~120 us a CasADi call, ~5 us compiled) running ``ekf._features_fn`` compiled,
+    or None where no compiler is found. The same expression graph as the CasADi call's, the same
+    operations in the same order."""
+    key = (type(ekf.model), ekf.model.intrinsics)
+    if key not in _FEATURES:
+        fn = ekf._features_fn
+        fallback = "the EKF's interpreted features"
+        path = compile_library(fn, fallback=fallback)
+        lib = None if path is None else load_library(path, fn.name(), fallback)
+        _FEATURES[key] = None if lib is None else (fn, lib)
+    built = _FEATURES[key]
+    if built is None:
+        return None
+    compiled = CompiledFunction(*built)
+
+    def features(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xi, dE_ds = compiled(s)
+        return xi.ravel(), dE_ds
+
+    return features

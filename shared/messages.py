@@ -50,6 +50,24 @@ class MessageError(ValueError):
     """A payload that is not a valid message of the expected model (the reason in the text)."""
 
 
+# Arrays up to this many values are checked value by value in Python: a numpy reduction costs
+# several microseconds by itself, ten times a Python loop over a message's few numbers.
+_SMALL = 64
+
+
+def _all_finite(arr: np.ndarray) -> bool:
+    if arr.size <= _SMALL:
+        return all(map(math.isfinite, arr.ravel().tolist()))
+    return bool(np.isfinite(arr).all())
+
+
+def _max_abs(arr: np.ndarray) -> float:
+    """max |value| of a finite array (0 for no values)."""
+    if arr.size > _SMALL:
+        return float(np.abs(arr).max())
+    return max(map(abs, arr.ravel().tolist()), default=0.0)
+
+
 # --- arrays ------------------------------------------------------------------------------------
 
 
@@ -61,14 +79,16 @@ class _ArraySpec:
         self.dtype = np.dtype(dtype)
         self.shape = shape
         self.finite = finite
+        self._fixed = None if None in shape else shape  # a shape compared at once
 
     def _check(self, arr: np.ndarray) -> np.ndarray:
-        if arr.ndim != len(self.shape) or any(
-            want is not None and have != want for have, want in zip(arr.shape, self.shape, strict=True)
+        if arr.shape != self._fixed and (
+            arr.ndim != len(self.shape)
+            or any(w is not None and h != w for h, w in zip(arr.shape, self.shape, strict=True))
         ):
             shape = tuple("any" if s is None else s for s in self.shape)
             raise ValueError(f"expected an array of shape {shape}, got {arr.shape}")
-        if self.finite and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        if self.finite and arr.dtype.kind == "f" and not _all_finite(arr):
             raise ValueError("expected finite values, got NaN or infinity")
         return arr
 
@@ -87,6 +107,12 @@ class _ArraySpec:
             if any(s < 0 for s in shape) or math.prod(shape) * dtype.itemsize != len(data):
                 raise ValueError(f"{len(data)} bytes do not make a {dtype} array of shape {shape}")
             return self._check(np.frombuffer(data, dtype=dtype).reshape(shape))
+        if isinstance(value, np.ndarray) and value.dtype == self.dtype:  # what nodes build: no cast
+            arr = value
+            if arr.flags.writeable or not arr.flags.c_contiguous:
+                arr = np.array(arr, order="C")  # a copy
+                arr.setflags(write=False)  # messages are values: nobody changes them in flight
+            return self._check(arr)
         if isinstance(value, np.ndarray | list | tuple):  # built in Python
             arr = np.asarray(value)
             if arr.dtype == object or not np.can_cast(arr.dtype, self.dtype, "same_kind"):
@@ -159,11 +185,15 @@ class TactileFrame(Message):
 
 
 def _symmetric(name: str, m: np.ndarray) -> None:
-    if not np.all(np.isfinite(m)):
+    if not _all_finite(m):
         raise ValueError(f"{name} must be finite")
-    if not np.allclose(m, m.T, rtol=1e-6, atol=1e-12 * max(1.0, float(np.abs(m).max()))):
+    atol = 1e-12 * max(1.0, _max_abs(m))
+    rows = m.tolist()  # a covariance's few numbers: Python is faster than numpy's reductions here
+    n = len(rows)
+    # np.allclose(m, m.T, rtol=1e-6, atol), element by element
+    if any(abs(rows[i][j] - rows[j][i]) > atol + 1e-6 * abs(rows[j][i]) for i in range(n) for j in range(n)):
         raise ValueError(f"{name} must be symmetric")
-    if np.any(np.diag(m) < 0):
+    if any(rows[i][i] < 0 for i in range(n)):
         raise ValueError(f"{name} must have a non-negative diagonal")
 
 
@@ -193,11 +223,11 @@ class ContourMeasurement(Message):
     def _check(self) -> ContourMeasurement:
         if self.contact:
             for name in ("s1", "s2", "xi"):
-                if not np.all(np.isfinite(getattr(self, name))):
+                if not _all_finite(getattr(self, name)):
                     raise ValueError(f"{name} must be finite when in contact")
             if self.s1[2] <= 0 or self.s2[2] <= 0 or self.xi[3] <= 0:
                 raise ValueError("depths Z and delta must be positive")
-            if max(np.abs(self.s1[:2]).max(), np.abs(self.s2[:2]).max()) > 1e4:
+            if max(_max_abs(self.s1[:2]), _max_abs(self.s2[:2])) > 1e4:
                 raise ValueError("pixel coordinates out of range")
             _symmetric("covariance", self.covariance)
         _check_corner(self.corner)
@@ -252,7 +282,7 @@ class ControlStatusName(enum.StrEnum):
 
 
 def _check_twist(twist: np.ndarray) -> None:
-    if np.abs(twist[:3]).max() > MAX_LINEAR_SPEED or np.abs(twist[3:]).max() > MAX_ANGULAR_SPEED:
+    if _max_abs(twist[:3]) > MAX_LINEAR_SPEED or _max_abs(twist[3:]) > MAX_ANGULAR_SPEED:
         raise ValueError(
             f"twist {twist.tolist()} is out of range ({MAX_LINEAR_SPEED} m/s, {MAX_ANGULAR_SPEED} rad/s)"
         )
@@ -307,7 +337,7 @@ class JointState(Message):
     def _check(self) -> JointState:
         if self.q.shape != self.q_dot.shape or not 1 <= self.q.size <= 16:
             raise ValueError(f"q {self.q.shape} and q_dot {self.q_dot.shape} must match (1 to 16 joints)")
-        if np.abs(self.q).max() > MAX_JOINT_ANGLE or np.abs(self.q_dot).max() > MAX_JOINT_SPEED:
+        if _max_abs(self.q) > MAX_JOINT_ANGLE or _max_abs(self.q_dot) > MAX_JOINT_SPEED:
             raise ValueError("joint positions or velocities out of range")
         return self
 

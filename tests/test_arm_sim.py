@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from shared.kinematics import N_JOINTS, Gen3Kinematics, Gen3Parameters, rotation_vector
+from shared.kinematics_codegen import SensorKinematics
 from shared.sim.arm_sim import ArmSimConfig, Push, SimulatedArm
 
 HOME = np.deg2rad([0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0])
@@ -230,3 +231,28 @@ def test_compiled_step_matches_numpy_at_the_limits_and_another_mounting(q_contou
     compiled, reference = _twin_runs(kin, q0, ArmSimConfig(damping=1e-2))
     assert compiled.kinematics.params.flange_to_sensor != Gen3Parameters().flange_to_sensor
     np.testing.assert_allclose(compiled.sensor_pose(), reference.sensor_pose(), atol=1e-12)
+
+
+def test_compiled_sensor_kinematics_match_numpy() -> None:
+    """The simulator nodes' compiled sensor pose and twist equal Gen3Kinematics' to rounding, on
+    random postures and another mounting; a vector that is not 7 joints gets numpy's error."""
+    tool = np.eye(4)
+    tool[:3, 3] = (0.01, -0.02, 0.08)
+    for kin in (
+        Gen3Kinematics(),
+        Gen3Kinematics(Gen3Parameters(flange_to_sensor=tuple(map(tuple, tool.tolist())))),
+    ):
+        fast = SensorKinematics(kin)
+        if not fast.compiled:
+            pytest.skip("no C compiler: the compiled kinematics are off")
+        rng = np.random.default_rng(8)
+        for _ in range(20):
+            q, q_dot = rng.uniform(-3.0, 3.0, N_JOINTS), rng.normal(0.0, 0.5, N_JOINTS)
+            np.testing.assert_allclose(fast.sensor_pose(q), kin.sensor_pose(q), rtol=0.0, atol=1e-14)
+            np.testing.assert_allclose(
+                fast.sensor_twist(q, q_dot), kin.sensor_twist(q, q_dot), rtol=0.0, atol=1e-14
+            )
+        with pytest.raises(ValueError, match="shape"):
+            fast.sensor_pose(np.zeros(6))
+        with pytest.raises(ValueError, match="shape"):
+            fast.sensor_twist(np.zeros(N_JOINTS), np.zeros(1))

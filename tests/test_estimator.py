@@ -573,3 +573,24 @@ def test_a_reacquisition_keeps_the_curvature() -> None:
     results = [ekf.update(t - 0.01 * i, jumped) for i in (2, 1)]
     assert [r.reason for r in results] == ["outlier", "reacquired"]
     assert ekf.curvature == pytest.approx(before, rel=0.05)
+
+
+def test_measurement_covariance_is_the_line_model() -> None:
+    """R (built in Python floats) equals the line model written with numpy: offset and orientation
+    of the line on the two v's (the orientation through the columns' lever about their midpoint,
+    both growing with sec(theta)), the points' own v, u and Z noise; bit for bit."""
+    model = TactileModel()
+    columns = np.array(model.intrinsics.columns, dtype=float)
+    lever = columns - columns.mean()
+    for config in (EKFConfig(), EKFConfig(meas_std_offset_px=0.7, meas_std_orientation_rad=0.012)):
+        for theta in (0.0, 0.3, -1.2, 1.5):
+            secant2 = 1.0 / math.cos(theta) ** 2
+            expected = np.zeros((6, 6))
+            expected[np.ix_([1, 4], [1, 4])] = (
+                config.meas_std_offset_px**2 * secant2 * np.ones((2, 2))
+                + (config.meas_std_orientation_rad * secant2) ** 2 * np.outer(lever, lever)
+                + config.meas_std_v_point_px**2 * np.eye(2)
+            )
+            expected[0, 0] = expected[3, 3] = config.meas_std_u_px**2
+            expected[2, 2] = expected[5, 5] = config.meas_std_z_m**2
+            np.testing.assert_array_equal(config.measurement_covariance(model, theta), expected)

@@ -115,3 +115,70 @@ def test_losing_contact_stops_the_arm() -> None:
     assert stopped.size
     np.testing.assert_array_equal(result.series["twist"][stopped[0] + 1 :], 0.0)
     assert result.metrics.duration_s < 10.0
+
+
+def _recorded_trials(folder: Path) -> list[tuple[str, int]]:
+    """Each recording's file name and the trial its metadata name."""
+    from mcap.reader import make_reader
+
+    out = []
+    for path in sorted(folder.glob("*.mcap")):
+        with path.open("rb") as f:
+            meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+        out.append((path.name, json.loads(meta["graph"]["value"])["simulation"]["trial"]))
+    return out
+
+
+def test_trials_in_worker_processes_are_the_serial_run(tmp_path: Path) -> None:
+    """--jobs: the same trials (seeded by their number), in trial order, each recording under the
+    name a serial run gives it (sim-0.mcap is trial 1's, whichever worker finished first)."""
+    from services.tools.run import run_trials
+
+    def trials(jobs: int, out: Path) -> list:
+        return run_trials(
+            "straight-edge", "vbt-mpc", 3, 0.02, 5, progress=False, out_dir=str(out), record=True, jobs=jobs
+        )
+
+    serial, parallel = trials(1, tmp_path / "serial"), trials(2, tmp_path / "parallel")
+    assert [r.trial for r in parallel] == [1, 2, 3]
+    for a, b in zip(serial, parallel, strict=True):
+        assert a.end_reason == b.end_reason
+        assert a.metrics.rmse == b.metrics.rmse  # the solve times alone are the wall clock's
+        for key in ("t", "xi_true", "xi_estimate", "twist", "arc_progress"):
+            np.testing.assert_array_equal(a.series[key], b.series[key])
+    expected = [("sim-0.mcap", 1), ("sim-1.mcap", 2), ("sim-2.mcap", 3)]
+    assert _recorded_trials(tmp_path / "serial") == expected
+    assert _recorded_trials(tmp_path / "parallel") == expected
+    assert not list((tmp_path / "parallel").glob(".trial-*"))  # the staging folders are gone
+
+
+def test_a_trial_failing_in_a_worker_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    # A controller field that does not exist passes the graph's check and fails when the worker
+    # builds the controller.
+    graph = trial_graph(load_graph(FEATURE_GRAPH), "straight-edge", "vbt-mpc", 1, 0, 0.02)
+    data = graph.model_dump(mode="json")
+    data["controller"]["overrides"] = {"no_such_gain": 1.0}
+    config = tmp_path / "graph.json"
+    config.write_text(json.dumps(data))
+    assert (
+        main(
+            [
+                "run",
+                "straight-edge",
+                "--trials",
+                "2",
+                "--jobs",
+                "2",
+                "--config",
+                str(config),
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert "no_such_gain" in err and "in trial" in err and "worker process" in err

@@ -4,15 +4,25 @@ Each trial builds the graph's nodes (``config/sim-features.toml`` at feature lev
 simulated features stand in for sensor and segmenter; ``config/sim.toml`` at image level, where
 frames are rendered and segmented) and runs them in the in-process executor as fast as the CPU
 allows, until the referee says the run is over. The referee's report is the trial's result.
+
+With ``jobs`` > 1 the trials run in that many worker processes (each builds its own graph; a
+trial is seeded by its number, so it comes out the same in any process): the results come back
+in trial order and each trial's recording gets the file name it would have had in a serial run,
+so a parallel run's summary and recordings are the serial run's.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
+import shutil
+import signal
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -141,6 +151,16 @@ def trial_graph(
     return GraphConfig.model_validate(data)
 
 
+def default_jobs(trials: int) -> int:
+    """Worker processes for ``trials`` trials: one per core this process may use, at most one per
+    trial (a single trial runs in this process)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(trials, cores))
+
+
 def run_trials(
     scenario_arg: str,
     controller: str,
@@ -154,19 +174,22 @@ def run_trials(
     graph: GraphConfig | None = None,
     out_dir: str | None = None,
     record: bool = False,
+    jobs: int = 1,
 ) -> list[TrialResult]:
     """Trials 1..N of a scenario (N: ``trials`` or the scenario's) with one controller; with
-    ``record``, each trial's recording in ``out_dir``."""
+    ``record``, each trial's recording in ``out_dir``; with ``jobs`` > 1, in that many worker
+    processes (the same results, in trial order; see the module docstring)."""
     scenario = load_scenario(scenario_arg)
     n_trials = trials if trials is not None else scenario.trials
     if n_trials < 1:
         raise ValueError(f"--trials must be at least 1, got {n_trials}")
     if vmax is not None and not vmax > 0:
         raise ValueError(f"--vmax must be a positive speed [m/s], got {vmax}")
+    if jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {jobs}")
     base = graph if graph is not None else load_graph(LEVELS[level])
-    results = []
-    for trial in range(1, n_trials + 1):
-        g = trial_graph(
+    graphs = [
+        trial_graph(
             base,
             scenario_arg,
             controller,
@@ -178,6 +201,12 @@ def run_trials(
             out_dir=out_dir,
             record=record,
         )
+        for trial in range(1, n_trials + 1)
+    ]
+    if min(jobs, n_trials) > 1:
+        return _run_parallel(graphs, min(jobs, n_trials), f"{scenario.name} {controller}", progress)
+    results = []
+    for trial, g in enumerate(graphs, start=1):
         bar = tqdm(
             total=1.0,
             desc=f"{scenario.name} {controller} trial {trial}/{n_trials}",
@@ -197,6 +226,128 @@ def run_trials(
         bar.close()
         results.append(result)
     return results
+
+
+# --- trials in worker processes ----------------------------------------------------------------
+
+
+def _worker_init() -> None:
+    # Ctrl-C reaches the whole process group: the parent alone handles it (it stops the workers).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _staging_dir(graph: GraphConfig, index: int) -> Path:
+    return Path(graph.logger.out_dir) / f".trial-{index}-{os.getpid()}"
+
+
+def _trial_job(job: tuple[int, dict[str, Any]]) -> tuple[int, TrialResult, list[str]]:
+    """One trial in a worker: (its index, its result, its recording's files in the order written).
+
+    The recording goes to a staging folder of its own, which the parent empties into the run's
+    folder in trial order (the logger takes the next free file name; workers finishing in any
+    order would otherwise shuffle the names). The recording's metadata still name the run's folder.
+    """
+    index, data = job
+    graph = GraphConfig.model_validate(data)
+    try:
+        trial = SimTrial(graph)
+        logger = trial.nodes.get("logger")
+        staging = None
+        if logger is not None:
+            staging = _staging_dir(graph, index)
+            logger.config = logger.config.model_copy(update={"out_dir": str(staging)})  # type: ignore[attr-defined]
+        try:
+            trial.run()
+        finally:
+            trial.close()
+        files: list[str] = []
+        if staging is not None and staging.is_dir():
+            # The logger numbers its files from 0 in a fresh folder: their numbers are their order.
+            numbered = sorted(staging.glob("*.mcap"), key=lambda p: int(p.stem.rsplit("-", 1)[1]))
+            files = [str(p) for p in numbered]
+        return index, trial.result(), files
+    except Exception as error:
+        sim = graph.simulation
+        error.add_note(f"in trial {sim.trial if sim is not None else index + 1} (a worker process)")
+        raise
+
+
+def _place_recording(files: list[str], out_dir: Path) -> None:
+    """Move a trial's staged files into ``out_dir`` under the next free ``<robot>-<n>.mcap``
+    names, as its logger would have named them there; the staging folder goes."""
+    for name in files:
+        src = Path(name)
+        robot = src.stem.rsplit("-", 1)[0]
+        n = 0
+        while True:
+            dst = out_dir / f"{robot}-{n}.mcap"
+            try:
+                os.link(src, dst)  # exclusive, like the logger's own "xb": an existing file stays
+                break
+            except FileExistsError:
+                n += 1
+        src.unlink()
+    if files:
+        shutil.rmtree(Path(files[0]).parent, ignore_errors=True)
+
+
+def _pool_context() -> multiprocessing.context.BaseContext:
+    """forkserver where there is one (the server imports the simulator once, each worker is a cheap
+    fork of it and never of this process's threads), else spawn."""
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload([__name__])
+        return ctx
+    return multiprocessing.get_context("spawn")
+
+
+def _run_parallel(graphs: list[GraphConfig], jobs: int, desc: str, progress: bool) -> list[TrialResult]:
+    """The trials of ``graphs`` in ``jobs`` worker processes, results in trial order."""
+    n = len(graphs)
+    results: list[TrialResult | None] = [None] * n
+    staged: dict[int, list[str]] = {}
+    placed = 0
+    bar = tqdm(total=n, desc=f"{desc}, {n} trials in {jobs} processes", disable=not progress, unit="trial")
+
+    def place_ready() -> None:
+        nonlocal placed
+        while placed < n and placed in staged:
+            out = Path(graphs[placed].logger.out_dir)
+            _place_recording(staged.pop(placed), out)
+            placed += 1
+
+    # An executor, not a multiprocessing.Pool: a worker that dies (killed, or a script without
+    # the `if __name__ == "__main__":` guard that spawn and forkserver need) breaks it with an
+    # error, where a Pool would start new workers for ever.
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_pool_context(), initializer=_worker_init)
+    try:
+        futures = [pool.submit(_trial_job, (i, g.model_dump(mode="json"))) for i, g in enumerate(graphs)]
+        for future in as_completed(futures):
+            index, result, files = future.result()
+            results[index] = result
+            staged[index] = files
+            place_ready()
+            bar.set_postfix_str(f"trial {index + 1}: {result.end_reason}")
+            bar.update(1)
+    except BaseException:
+        # A failed trial or Ctrl-C: the other workers stop now (the executor has no terminate
+        # before Python 3.14; its processes are a documented-stable private attribute).
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        raise
+    finally:
+        pool.shutdown(wait=True)
+        bar.close()
+        # Whatever finished goes where a serial run would have put it (after a failure, the
+        # trials before it); a staging folder left by a stopped trial goes.
+        place_ready()
+        for i, g in enumerate(graphs):
+            if "logger" in g.nodes:
+                for folder in Path(g.logger.out_dir).glob(f".trial-{i}-*"):
+                    shutil.rmtree(folder, ignore_errors=True)
+    return [r for r in results if r is not None]
 
 
 def summary_json(results: list[TrialResult]) -> dict[str, Any]:
@@ -244,10 +395,15 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ValueError(f"--trials must be at least 1, got {args.trials}")
         if args.vmax is not None and not args.vmax > 0:
             raise ValueError(f"--vmax must be a positive speed [m/s], got {args.vmax}")
+        if args.jobs is not None and args.jobs < 1:
+            raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
         scenario = load_scenario(args.scenario)
+        n_trials = args.trials if args.trials is not None else scenario.trials
+        jobs = args.jobs if args.jobs is not None else default_jobs(n_trials)
         out = Path(args.out or f"runs/{scenario.name}-{args.controller}")
         recording = out / "recording"
         earlier = set(recording.glob("*.mcap"))
+        start = time.perf_counter()
         results = run_trials(
             args.scenario,
             args.controller,
@@ -258,10 +414,16 @@ def cmd_run(args: argparse.Namespace) -> int:
             graph=graph,
             out_dir=str(recording),
             record=True,
+            jobs=jobs,
         )
+        wall_s = time.perf_counter() - start
     except (ValueError, FileNotFoundError) as error:
-        print(f"vbt run: {error}", file=sys.stderr)
+        where = "".join(f" ({note})" for note in getattr(error, "__notes__", ()))
+        print(f"vbt run: {error}{where}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # the worker processes are stopped; the finished trials' recordings kept
+        print("vbt run: interrupted", file=sys.stderr)
+        return 130
     out.mkdir(parents=True, exist_ok=True)
     summary = summary_json(results)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -271,6 +433,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     report_ok = write_run_report(sorted(set(recording.glob("*.mcap")) - earlier), out / "report", title)
     agg = summary["aggregate"]
     print(f"{agg['completed']}/{agg['trials']} trials completed; results in {out}/summary.json")
+    simulated = sum(r.metrics.duration_s for r in results)
+    print(
+        f"  {simulated:.1f} s simulated in {wall_s:.1f} s ({simulated / max(wall_s, 1e-9):.1f}x real time, "
+        f"{jobs} process{'es' if jobs > 1 else ''})"
+    )
     for t in summary["trials"]:
         rmse = ", ".join(f"{k} {v:.3g}" for k, v in t["rmse"].items())
         settle = "never" if t["settling_time_s"] is None else f"{t['settling_time_s']:.2f} s"
@@ -292,6 +459,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--vmax", type=float, default=None, help="maximum forward speed [m/s] (default: the scenario's)"
     )
     run.add_argument("--seed", type=int, default=0)
+    run.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="trials run at once, each in a worker process (default: one per core, at most one per trial)",
+    )
     run.add_argument(
         "--level",
         choices=sorted(LEVELS),

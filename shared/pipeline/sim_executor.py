@@ -110,15 +110,18 @@ class SimExecutor:
         self._push(t_ns, _TIMER, index, fire)
 
     def _publish(self, node: Node, emits: Iterable[Emit]) -> None:
+        outputs = node.outputs
         for emit in emits:
-            if emit.stream not in node.outputs:
+            spec = outputs.get(emit.stream)
+            if spec is None:
                 raise ValueError(f"{node.service} emitted on {emit.stream!r}, not one of its outputs")
             stream = f"{node.service}/{emit.stream}"
             message = emit.message
-            if not isinstance(message, node.outputs[emit.stream].message):
-                raise TypeError(f"{stream} carries {node.outputs[emit.stream].message.__name__}")
-            message.header.seq = self._seq[stream]
-            self._seq[stream] += 1
+            if not isinstance(message, spec.message):
+                raise TypeError(f"{stream} carries {spec.message.__name__}")
+            seq = self._seq[stream]
+            message.header.seq = seq
+            self._seq[stream] = seq + 1
             if self.wire:
                 message = decode(type(message), encode(message))
             self.stats.published[stream] += 1
@@ -131,7 +134,7 @@ class SimExecutor:
                     self.stats.dropped[stream] += 1
                     continue
                 delay_s += lo + u[1] * (hi - lo)
-            t_ns = self.now_ns + round(delay_s * NS)
+            t_ns = self.now_ns + round(delay_s * NS) if delay_s else self.now_ns
             if self._recorders:
                 payload = encode(message)
                 for recorder in self._recorders:
@@ -142,8 +145,10 @@ class SimExecutor:
                 self._push(t_ns, _DELIVERY, 0, self._delivery(subscriber, port, message))
 
     def _delivery(self, node: Node, port: str, message: Message) -> Callable[[], None]:
+        key = f"{node.service}.{port}"
+
         def deliver() -> None:
-            self.stats.delivered[f"{node.service}.{port}"] += 1
+            self.stats.delivered[key] += 1
             self._publish(node, node.on_input(port, message, self.now_ns))
 
         return deliver

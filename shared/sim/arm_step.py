@@ -24,39 +24,7 @@ import numpy as np
 
 from shared.compiled_function import compile_library, load_library
 from shared.kinematics import N_JOINTS, Gen3Parameters
-
-
-def _snap(value: float) -> float:
-    """cos/sin of the DH table's multiples of pi/2 as exact 0 (as ``Gen3Kinematics`` does)."""
-    return 0.0 if abs(value) < 1e-12 else value
-
-
-def _sensor_pose_and_jacobian(params: Gen3Parameters, q: ca.SX, T_FC: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """(R_BC (3 x 3), J_C (6 x 7)) at q, the same chain as ``Gen3Kinematics``, the sensor at T_FC
-    on the flange."""
-    T = ca.SX(np.asarray(params.base_to_frame0, dtype=float))
-    axes, origins = [], []
-    for i, (alpha, a, d, offset) in enumerate(params.dh_table):
-        axes.append(T[:3, 2])
-        origins.append(T[:3, 3])
-        theta = q[i] + offset
-        c, s = ca.cos(theta), ca.sin(theta)
-        c_a, s_a = _snap(math.cos(alpha)), _snap(math.sin(alpha))
-        link = ca.vertcat(
-            ca.horzcat(c, -s * c_a, s * s_a, a * c),
-            ca.horzcat(s, c * c_a, -c * s_a, a * s),
-            ca.horzcat(0.0, s_a, c_a, d),
-            ca.horzcat(0.0, 0.0, 0.0, 1.0),
-        )
-        T = ca.mtimes(T, link)
-    T = ca.mtimes(T, T_FC)
-    R, p = T[:3, :3], T[:3, 3]
-    J_B = ca.vertcat(
-        ca.horzcat(*(ca.cross(z, p - o) for z, o in zip(axes, origins, strict=True))),
-        ca.horzcat(*axes),
-    )
-    J_C = ca.vertcat(ca.mtimes(R.T, J_B[:3, :]), ca.mtimes(R.T, J_B[3:, :]))
-    return R, J_C
+from shared.kinematics_codegen import sensor_pose_and_jacobian
 
 
 def _cholesky_solve(A: ca.SX, b: ca.SX) -> ca.SX:
@@ -103,7 +71,8 @@ def midpoint_step(params: Gen3Parameters) -> ca.Function:
     q_dot_max = ca.DM(np.asarray(params.joint_velocity_limits, dtype=float))
 
     def joint_velocity(q_: ca.SX) -> ca.SX:
-        R, J = _sensor_pose_and_jacobian(params, q_, T_FC)
+        T, J = sensor_pose_and_jacobian(params, q_, T_FC)
+        R = T[:3, :3]
         v = ca.vertcat(twist[:3] + ca.mtimes(R.T, push), twist[3:])
         A = ca.mtimes(J, J.T) + damping * damping * ca.SX.eye(6)
         q_dot = ca.mtimes(J.T, _cholesky_solve(A, v))

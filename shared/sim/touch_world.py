@@ -27,6 +27,7 @@ previous reading's arc when there is one, so that it runs on continuously throug
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -95,6 +96,7 @@ class _SegmentIndex:
         P = points[rows]
         self.centres = P.mean(axis=1)
         self.radii = np.linalg.norm(P - self.centres[:, None, :], axis=-1).max(axis=1) + pad
+        self._reach_radius, self._reach2 = math.nan, self.radii  # chunks_near's, for its last radius
         # Per-segment tables for nearest-point queries; padding segments sit far away.
         self._seg_start = np.where(self.valid[..., None], P[:, :-1], 1e9)
         self._seg_dir = np.where(self.valid[..., None], P[:, 1:] - P[:, :-1], 0.0)
@@ -102,8 +104,10 @@ class _SegmentIndex:
         self._seg_inv_len2 = np.where(len2 > 0.0, 1.0 / np.where(len2 > 0.0, len2, 1.0), 0.0)
 
     def chunks_near(self, centre: np.ndarray, radius: float) -> np.ndarray:
-        d = np.linalg.norm(self.centres - centre, axis=1)
-        return np.flatnonzero(d <= radius + self.radii)
+        if radius != self._reach_radius:  # squared distances against squared reaches: no sqrt
+            self._reach_radius, self._reach2 = radius, (radius + self.radii) ** 2
+        w = self.centres - centre
+        return np.flatnonzero(np.einsum("ij,ij->i", w, w) <= self._reach2)
 
     def nearest_segment(self, p: np.ndarray) -> tuple[int, float, float, np.ndarray]:
         """(segment index, fraction along it, distance, closest point) of the polyline to p."""
@@ -173,6 +177,12 @@ class Contour:
         seg = np.diff(ext, axis=0)
         self._seg_len = np.linalg.norm(seg, axis=1)
         self._cum = np.concatenate([[0.0], np.cumsum(self._seg_len)])
+        # For the windowed nearest-point search: Python lists (bisect and scalar reads are far
+        # cheaper on them than numpy's calls on one element) and the segments' vectors.
+        self._cum_list = self._cum.tolist()
+        self._seg_len_list = self._seg_len.tolist()
+        self._seg = seg
+        self._seg_len2 = self._seg_len**2
         self.length = float(self._cum[-1])
         dirs = seg / self._seg_len[:, None]
         # Vertex tangents: the mean of the adjacent segments' directions (a corner gets the bisector).
@@ -311,7 +321,7 @@ class Contour:
         whole contour once ``2 reach >= length``); an open contour's is clipped to [0, length].
         """
         q = np.asarray(p, dtype=float)
-        if q.shape != (3,) or not np.all(np.isfinite(q)):
+        if q.shape != (3,) or not all(map(math.isfinite, q.tolist())):
             raise ValueError(f"nearest_within() needs a finite point (3,), got {p!r}")
         if not math.isfinite(arc):
             raise ValueError(f"nearest_within() needs a finite arc, got {arc}")
@@ -329,25 +339,29 @@ class Contour:
             centre = min(max(arc, 0.0), L)
             windows = [(max(centre - reach, 0.0), min(centre + reach, L))]
         n_seg = len(self._seg_len)
+        cum, seg_len = self._cum_list, self._seg_len_list
         best: tuple[float, float, np.ndarray] | None = None
         for a0, a1 in windows:
-            i0 = int(np.clip(np.searchsorted(self._cum, a0, side="right") - 1, 0, n_seg - 1))
-            i1 = int(np.clip(np.searchsorted(self._cum, a1, side="left") - 1, i0, n_seg - 1))
-            i = np.arange(i0, i1 + 1)
-            A = self._ext[i]
-            D = self._ext[i + 1] - A
-            seg_len = self._seg_len[i]
-            # Only the part of each segment inside the window counts (the end segments are cut).
-            f_lo = np.clip((a0 - self._cum[i]) / seg_len, 0.0, 1.0)
-            f_hi = np.clip((a1 - self._cum[i]) / seg_len, 0.0, 1.0)
+            i0 = min(max(bisect.bisect_right(cum, a0) - 1, 0), n_seg - 1)
+            i1 = min(max(bisect.bisect_left(cum, a1) - 1, i0), n_seg - 1)
+            A = self._ext[i0 : i1 + 1]
+            D = self._seg[i0 : i1 + 1]
             w = q - A
-            f = np.clip(np.einsum("ij,ij->i", w, D) / seg_len**2, f_lo, f_hi)
+            f = np.einsum("ij,ij->i", w, D) / self._seg_len2[i0 : i1 + 1]
+            np.maximum(f, 0.0, out=f)
+            np.minimum(f, 1.0, out=f)
+            # Only the part of each segment inside the window counts: the end segments are cut
+            # (the others lie inside it whole, their fractions clipped to [0, 1] as they are).
+            for k, i in ((0, i0), (i1 - i0, i1)):
+                lo = min(max((a0 - cum[i]) / seg_len[i], 0.0), 1.0)
+                hi = min(max((a1 - cum[i]) / seg_len[i], 0.0), 1.0)
+                f[k] = min(max(f[k], lo), hi)
             e = w - f[:, None] * D
             d2 = np.einsum("ij,ij->i", e, e)
-            k = int(np.argmin(d2))
+            k = int(d2.argmin())
             dist = math.sqrt(float(d2[k]))
             if best is None or dist < best[1]:
-                best = (float(self._cum[i[k]] + f[k] * seg_len[k]), dist, A[k] + f[k] * D[k])
+                best = (cum[i0 + k] + float(f[k]) * seg_len[i0 + k], dist, A[k] + f[k] * D[k])
         assert best is not None  # windows is never empty
         found, dist, point = best
         if self.closed and found >= L:
@@ -517,6 +531,7 @@ class TouchWorld:
         self._slopes_arr = np.array(self._slopes)[:, None, None]
         self._crest = obj.crest_points()
         self._index = _SegmentIndex(self._crest, self.contour.closed, pad=0.0)
+        self._chunk_points = self._crest[self._index.rows]  # (chunks, K + 1, 3)
         # The sensing volume: crossings have 0 < Z < z_rest, |X| = |k| Z_eff, v inside the image;
         # the sphere around its box's centre bounds it.
         half_x = max(abs(s) for s in self._slopes) * k.z_rest
@@ -633,27 +648,37 @@ class TouchWorld:
         sel = self._index.chunks_near(centre, self._sense_radius)
         if sel.size == 0:
             return np.empty((0, 3)), np.empty((0, 3))
-        # Crest points in C, with a 4th coordinate: the crest's depth as seen (sunk if compliant).
-        Pc = np.empty((sel.size, self._index.chunk + 1, 4))
-        Pc[..., :3] = (self._crest[self._index.rows[sel]] - t) @ R
+        # Crest points in C, and the crest's depth as seen (sunk if compliant).
+        Pc = (self._chunk_points[sel] - t) @ R
         zr = self._z_rest
-        Zg = Pc[..., 2]
         c = self.obj.compliance
-        Pc[..., 3] = np.where(Zg < zr, zr - (zr - Zg) * (1.0 - c), Zg) if c > 0.0 else Zg
+        Zg = Pc[..., 2]
+        Zs = np.where(Zg < zr, zr - (zr - Zg) * (1.0 - c), Zg) if c > 0.0 else Zg
         # Signed distance (scaled) to each column's plane X = k Z_seen; crossings where it changes sign.
-        G = Pc[None, ..., 0] - self._slopes_arr * Pc[None, ..., 3]
+        G = Pc[None, ..., 0] - self._slopes_arr * Zs[None]
         pos = G > 0.0
         col, i, j = np.nonzero((pos[..., :-1] != pos[..., 1:]) & self._index.valid[sel])
-        g0 = G[col, i, j]
-        a = (g0 / (g0 - G[col, i, j + 1]))[:, None]
-        A = Pc[i, j]
-        Q = A + a * (Pc[i, j + 1] - A)  # (n, 4): X, Y, Z geometric, Z seen
-        Z = Q[:, 3]
-        v = self._f * Q[:, 1] / np.where(Z > 0.0, Z, 1.0) + self._cy
-        ok = (Z > 0.0) & (Q[:, 2] > 0.0) & (Z < zr) & (v >= 0.0) & (v < self._height)
-        s = np.column_stack([self._columns_arr[col], v, Z])[ok]
-        first = col[ok] == 0
-        return s[first], s[~first]
+        # A crossing or two per column: the interpolation in Python floats (numpy's calls on a
+        # handful of values cost more than the arithmetic), the same operations as on arrays.
+        g0s, g1s = G[col, i, j].tolist(), G[col, i, j + 1].tolist()
+        As, Bs = Pc[i, j].tolist(), Pc[i, j + 1].tolist()
+        if c > 0.0:
+            zsa, zsb = Zs[i, j].tolist(), Zs[i, j + 1].tolist()
+        else:
+            zsa, zsb = [a[2] for a in As], [b[2] for b in Bs]
+        f, cy, height = self._f, self._cy, self._height
+        found: tuple[list[list[float]], list[list[float]]] = ([], [])
+        for k, column in enumerate(col.tolist()):
+            g0 = g0s[k]
+            a = g0 / (g0 - g1s[k])
+            A, B = As[k], Bs[k]
+            Y = A[1] + a * (B[1] - A[1])
+            Zgeo = A[2] + a * (B[2] - A[2])
+            Z = zsa[k] + a * (zsb[k] - zsa[k])
+            v = f * Y / (Z if Z > 0.0 else 1.0) + cy
+            if Z > 0.0 and Zgeo > 0.0 and Z < zr and 0.0 <= v < height:
+                found[column != 0].append([self._columns[column], v, Z])
+        return np.array(found[0]).reshape(-1, 3), np.array(found[1]).reshape(-1, 3)
 
     def sense(
         self, T_BC: np.ndarray, previous: TouchReading | None = None, max_step_m: float = MAX_STEP_M
