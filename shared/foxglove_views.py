@@ -121,6 +121,7 @@ class ViewMessage:
 # --- JSON views --------------------------------------------------------------------------------------
 
 _ABSENT: Any = object()  # a converter's "no value": the field is left out of its object
+_MISSING: Any = object()  # a field not in a msgpack map
 Convert = Callable[[Any], Any]
 
 
@@ -149,6 +150,10 @@ def _clean(value: Any) -> Any:
     if isinstance(value, np.generic):
         return _clean(value.item())
     return str(value)  # nothing the models allow gets here; a string is still valid JSON
+
+
+# memoryview's formats that are numpy's dtype chars too (C's types: both follow the platform's).
+_MEMORYVIEW_FORMATS = frozenset("?bBhHiIlLqQfd")
 
 
 def _array_spec(metadata: tuple[Any, ...]) -> Any:
@@ -188,8 +193,7 @@ def _array_view(spec: Any) -> tuple[dict[str, Any], Convert, Convert]:
         else:
             schema["prefixItems"] = [{"type": ["number", "null"]}] * size
 
-    def convert(arr: np.ndarray) -> Any:
-        values = arr.ravel().tolist()
+    def finish(values: list[Any]) -> list[Any]:
         # A finite sum says every value is finite (one that overflows is checked value by value),
         # and costs far less than numpy's isfinite on the few values a message holds.
         if kind == "f" and not math.isfinite(sum(values)):
@@ -199,7 +203,17 @@ def _array_view(spec: Any) -> tuple[dict[str, Any], Convert, Convert]:
                 values = [v if math.isfinite(v) else None for v in values]
         return values
 
+    def convert(arr: np.ndarray) -> Any:
+        return finish(arr.ravel().tolist())
+
     dtype_str = spec.dtype.str  # as messages write it ("<f8"): compared as a string first
+    itemsize = spec.dtype.itemsize
+    # Every dimension declared: the shape is one comparison (and its items' types one more).
+    fixed = None if size is None else list(shape)
+    int_dims = [int] * len(shape)
+    # A dtype in this machine's byte order with a C type of its own reads as a memoryview of the
+    # bytes (the same Python values as numpy's tolist, in a fifth of its time on a few values).
+    cast = spec.dtype.char if spec.dtype.isnative and spec.dtype.char in _MEMORYVIEW_FORMATS else None
 
     def wire(value: Any) -> Any:
         # {dtype, shape, data} as it travelled: exactly the declared dtype and shape, or not plain.
@@ -207,19 +221,21 @@ def _array_view(spec: Any) -> tuple[dict[str, Any], Convert, Convert]:
             _not_plain()
         dims = value.get("shape")
         dtype = value.get("dtype")
-        if (
-            (dtype != dtype_str and np.dtype(str(dtype)) != spec.dtype)
-            or not isinstance(dims, list)
-            or len(dims) != len(shape)
-        ):
+        if (dtype != dtype_str and np.dtype(str(dtype)) != spec.dtype) or type(dims) is not list:
             _not_plain()
-        if any(
-            type(d) is not int or d < 0 or (want is not None and d != want)
-            for d, want in zip(dims, shape, strict=True)
-        ):
-            _not_plain()
-        if len(data) != math.prod(dims) * spec.dtype.itemsize:
-            _not_plain()
+        if fixed is not None:
+            if dims != fixed or list(map(type, dims)) != int_dims or len(data) != size * itemsize:
+                _not_plain()
+        else:
+            if len(dims) != len(shape) or any(
+                type(d) is not int or d < 0 or (want is not None and d != want)
+                for d, want in zip(dims, shape, strict=True)
+            ):
+                _not_plain()
+            if len(data) != math.prod(dims) * itemsize:
+                _not_plain()
+        if cast is not None:
+            return finish(memoryview(data).cast(cast).tolist())
         return convert(np.frombuffer(data, dtype=spec.dtype))
 
     return schema, convert, wire
@@ -413,9 +429,10 @@ class JsonView:
             _not_plain()  # a field missing (pydantic may fill a default) or one too many
         out: dict[str, Any] = {}
         for name, wire in self._wire:
-            if name not in data:
+            value = data.get(name, _MISSING)
+            if value is _MISSING:
                 _not_plain()
-            value = wire(data[name])
+            value = wire(value)
             if value is not _ABSENT:
                 out[name] = value
         return out
@@ -436,9 +453,14 @@ class JsonView:
         return _dumps(self.object(message))
 
 
+# allow_nan=False: a NaN that slipped through would be invalid JSON; better an error here. One
+# encoder for every view (json.dumps with options builds one per call); no circular check: the
+# objects are made here from msgpack or a model, and hold no cycle.
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, check_circular=False)
+
+
 def _dumps(obj: dict[str, Any]) -> bytes:
-    # allow_nan=False: a NaN that slipped through would be invalid JSON; better an error here.
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    return _ENCODER.encode(obj).encode()
 
 
 def json_view_schema(model: type[BaseModel]) -> dict[str, Any]:
@@ -646,7 +668,7 @@ class Views:
             out = [ViewMessage(channel, data, publish_time_ns, seq)]
             q, stamp = (obj["q"], obj["header"]["stamp_ns"]) if model is JointState else (None, 0)
         if q is not None:
-            tf = self._transform(np.asarray(q, dtype=float), stamp, publish_time_ns)
+            tf = self._transform(q, stamp, publish_time_ns)
             if tf is not None:
                 out.append(tf)
         return out
@@ -670,12 +692,14 @@ class Views:
             )
         return out
 
-    def _transform(self, q: np.ndarray, stamp: int, publish_time_ns: int) -> ViewMessage | None:
-        if q.shape != (N_JOINTS,) or not np.isfinite(q).all():
-            return None  # another arm (or no state at all): no Gen3 pose to show
+    def _transform(self, joints: Any, stamp: int, publish_time_ns: int) -> ViewMessage | None:
         due = self._tf_due_ns
         if due is not None and stamp < due and due - stamp <= self._tf_period_ns:
             return None  # thinned (a stamp going back further, a restart, is shown at once)
+        # Only now the joints as an array: most states (125 Hz, to 30) are thinned above.
+        q = np.asarray(joints, dtype=float)
+        if q.shape != (N_JOINTS,) or not np.isfinite(q).all():
+            return None  # another arm (or no state at all): no Gen3 pose to show
         # On a grid, so that 125 Hz thins to 30 Hz rather than to every fifth (25 Hz); a gap
         # starts the grid again.
         if due is None or stamp - due >= self._tf_period_ns or stamp < due:

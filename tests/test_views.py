@@ -598,8 +598,21 @@ def test_the_fast_path_gives_the_same_views_and_leaves_the_rest_to_the_full_deco
     bad_q = {**state, "q": {**state["q"], "data": np.full(7, np.nan).tobytes()}}  # finite arrays only
     no_seq = {**state, "header": {"stamp_ns": 1, "frame_id": ""}}  # seq has a default
     wrong_dtype = {**state, "q": {"dtype": "<f4", "shape": [7], "data": np.zeros(7, "<f4").tobytes()}}
-    for data in (bad_q, no_seq, wrong_dtype, {**state, "extra": 1}, {"header": state["header"]}):
+    # The shape in integers and the bytes it says, in the declared byte order: a shape that only
+    # compares equal (7.0), bytes short of the shape or another byte order are not plain.
+    odd_shapes = [
+        {**state, "q": {**state["q"], "shape": [7.0]}},
+        {**state, "q": {**state["q"], "data": np.zeros(6).tobytes()}},
+        {**state, "q": {**state["q"], "dtype": ">f8", "data": np.zeros(7, ">f8").tobytes()}},
+    ]
+    for data in (bad_q, no_seq, wrong_dtype, *odd_shapes, {**state, "extra": 1}, {"header": state["header"]}):
         assert JsonView(JointState).from_payload(msgpack.packb(data)) is None
+    # A declared length (a twist's 6) is exactly that, or not plain either.
+    twist = TwistCommand(header=Header(stamp_ns=1), twist=np.zeros(6)).model_dump(mode="python")
+    assert JsonView(TwistCommand).from_payload(msgpack.packb(twist)) is not None
+    for n in (5, 7):
+        short = {**twist, "twist": {**twist["twist"], "shape": [n], "data": np.zeros(n).tobytes()}}
+        assert JsonView(TwistCommand).from_payload(msgpack.packb(short)) is None
     views = Views()
     with pytest.raises(MessageError):
         views.convert("bridge/joint_state", JointState, msgpack.packb(bad_q), 0, 0)
