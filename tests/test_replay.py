@@ -157,7 +157,8 @@ def settle(collector: Collector, expected: int, timeout_s: float = 5.0) -> list[
 def check_replayed(got: list[Got], sent: list[Sent], rate: float | None) -> None:
     """Every message once, byte for byte, each key in the recorded order and with its stream's
     priority; across keys, a message is only overtaken by one of a higher priority sent in the
-    same burst (Zenoh's priorities: at a paced rate, within 10 ms of it)."""
+    same burst (Zenoh's priorities: at a paced rate, within 100 ms of it: a busy 2-core machine
+    delays a message by tens of ms, the very first most, seen 20 ms at 1x)."""
     by_stream: dict[str, list[int]] = defaultdict(list)
     for i, s in enumerate(sent):
         by_stream[s.stream].append(i)
@@ -175,7 +176,7 @@ def check_replayed(got: list[Got], sent: list[Sent], rate: float | None) -> None
     missing = {s: len(i) - position[s] for s, i in by_stream.items() if position[s] != len(i)}
     assert not missing, f"missing: {missing}"
     rank = {s: {"controller/twist": 0, "sensor/frame": 2}.get(s, 1) for s in by_stream}  # 0 goes first
-    window_ns = None if rate is None else 10e6 * rate
+    window_ns = None if rate is None else 100e6 * rate
     for a, i in enumerate(order):
         for j in order[a + 1 :]:
             if j < i:  # sent[j] was sent before sent[i] but arrived after it
