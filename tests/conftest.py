@@ -7,6 +7,7 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
+import services  # noqa: F401  (before numpy: one BLAS thread per process)
 from shared.bus import open_session
 from shared.pipeline.config import BusConfig
 from tests.helpers import free_port, unique_robot
