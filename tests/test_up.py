@@ -102,6 +102,9 @@ def make_setup(tmp_path: Path, length_m: float = 0.06, **referee: Any) -> Setup:
     data["bus"]["router_listen"] = [endpoint]
     data["robot"] = robot = f"up-{uuid.uuid4().hex[:10]}"  # no other run's messages reach this one
     data["referee"].update(referee)
+    # The supervisor is under test, not the frame rate: 10 frames a second leave a slower 2-core
+    # machine (seen: stale-measurement stops from the start at 15) room for the seven processes.
+    data["sensor"]["rate_hz"] = 10.0
     graph = GraphConfig.model_validate(data)
     path = tmp_path / "graph.json"
     path.write_text(graph.to_json())
@@ -427,12 +430,14 @@ def test_sigterm_mid_run_stops_everything_and_still_writes_the_summary(tmp_path:
         assert_every_service_up(status_json(setup, up), up, setup.nodes)
         with watching(setup) as watch:
             watch.wait_for_motion(up, progress_m=0.005, timeout_s=40.0)
-        for _ in range(5):
+        for _ in range(10):
             resume = vbt("resume", "--config", str(setup.written))
             if resume.returncode == 0 and "nothing to resume" in resume.stdout:
                 break
-            # A stall can stop the arm for a moment on a busy machine: then it answers for the stop.
-            assert "resumed" in resume.stdout, (resume.stdout, resume.stderr)
+            # A stall can stop the arm for a moment on a busy machine: then it answers for the stop
+            # ("resumed", or "not resumed" until a fresh frame in contact), or, on a slower machine,
+            # misses the 2 s the command waits for an answer.
+            assert "resumed" in resume.stdout or "no answer" in resume.stderr, (resume.stdout, resume.stderr)
             time.sleep(0.5)
         else:
             raise AssertionError(f"the controller never answered 'nothing to resume': {resume.stdout}")
