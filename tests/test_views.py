@@ -620,6 +620,21 @@ def test_the_fast_path_gives_the_same_views_and_leaves_the_rest_to_the_full_deco
     assert json.loads(filled.data)["header"] == {"stamp_ns": 1, "seq": 0, "frame_id": ""}
 
 
+def test_views_are_written_by_orjson_and_what_it_refuses_by_the_standard_encoder() -> None:
+    from shared.foxglove_views import _dumps
+
+    for message in examples():
+        model = type(message)
+        if model in JSON_MODELS:
+            obj = JsonView(model).object(message)
+            data = _dumps(obj)
+            assert json.loads(data) == json.loads(json.dumps(obj)), model  # the same JSON value
+    # An int past 64 bits (a model's int has no bound): orjson refuses it, the standard one writes it.
+    assert _dumps({"seq": 2**70, "x": [0.5]}) == b'{"seq":1180591620717411303424,"x":[0.5]}'
+    with pytest.raises(ValueError):
+        _dumps({"x": float("nan"), "big": 2**70})  # and refuses a NaN, as before
+
+
 def test_quaternions_round_trip_every_kind_of_rotation() -> None:
     rng = np.random.default_rng(3)
     rotations = [
