@@ -41,7 +41,9 @@ APPROACH_M = 0.010  # [m] from the start to the vertex, and from the vertex to t
 
 def chord_features(x: ca.MX, y: ca.MX, psi: ca.MX, half_spacing: float, corner: float) -> tuple:
     """(beta, r) of the chord between the columns' crossings with the contour: the incoming ray
-    y = 0, x <= 0, then the outgoing ray at angle ``corner`` from the vertex at the origin."""
+    y = 0, x <= 0, then the outgoing ray at angle ``corner`` from the vertex at the origin. The
+    symbolic twin (in the world's frame, for IPOPT) of the controllers' corner model,
+    ``shared.controllers.corner.chord_features``; a test holds the two equal."""
     c, s = ca.cos(psi), ca.sin(psi)
     lateral = []
     for X in (-half_spacing, half_spacing):

@@ -20,9 +20,10 @@ The machine may be shared, so the closed loop runs ``--repeats`` times (median o
 and, interleaved with it in the same process, the same trial in each of ``VARIANTS`` (the
 simulated arm's numpy integration instead of its compiled step; the EKF's prediction compiled;
 the referee at half its rate; the graph with its logger recording every message, as `vbt run`
-does, which the others leave out): ``variants`` gives each one's bridge and estimator cost and
-real-time factor, and their ratios to the code as it is, run by run, which a busy machine
-disturbs far less than the absolute numbers (and what the variant does to the trial's RMSE).
+does, which the others leave out; the same with the raw channels only, no Foxglove views):
+``variants`` gives each one's bridge and estimator cost and real-time factor, and their ratios
+to the code as it is, run by run, which a busy machine disturbs far less than the absolute
+numbers (and what the variant does to the trial's RMSE).
 
 About two minutes on one free core (fifteen closed-loop runs, then the IPOPT run, about
 half of it; ``--no-ipopt`` skips that, ``--no-variants`` the variants, ``--seconds S`` cuts each run;
@@ -167,15 +168,24 @@ def referee_25hz(trial: SimTrial) -> None:
     trial.nodes["referee"].rate_hz = 25.0
 
 
+def raw_channels_only(trial: SimTrial) -> None:
+    """The logger without Foxglove's views: the raw channels alone (``[logger] views = false``)."""
+    logger = trial.nodes["logger"]
+    logger.config = logger.config.model_copy(update={"views": False})  # type: ignore[attr-defined]
+
+
 # The variants run beside the code as it is, interleaved: what each change is worth. RECORDED is
-# the graph with its logger, recording every message as `vbt run` does (the others run without).
+# the graph with its logger, recording every message as `vbt run` does (the others run without);
+# RECORDED_RAW the same without the views.
 RECORDED = "recorded, as vbt run"
+RECORDED_RAW = "recorded, raw channels only"
 VARIANTS: dict[str, Callable[[SimTrial], None] | None] = {
     "as is": None,
     "numpy arm": numpy_arm,
     "compiled EKF prediction": compiled_ekf,
     "referee at 25 Hz": referee_25hz,
     RECORDED: None,
+    RECORDED_RAW: raw_channels_only,
 }
 
 
@@ -282,7 +292,7 @@ def main(argv: list[str] | None = None) -> None:
     names = list(VARIANTS) if args.variants else ["as is"]
     if ekf_compiled_already() and "compiled EKF prediction" in names:
         names.remove("compiled EKF prediction")
-    graphs = {name: make_graph(record=True) if name == RECORDED else graph for name in names}
+    graphs = {name: make_graph(record=True) if name in (RECORDED, RECORDED_RAW) else graph for name in names}
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in names}
     with recordings:
         for r in range(args.repeats):

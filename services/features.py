@@ -27,7 +27,7 @@ from shared.pipeline.node import Emit, Emits, Input, Node, Output
 from shared.sim.corner_sim import measure_corner
 from shared.sim.measurement_sim import FeatureSensorSim, corner_arcs, nearest_corner
 from shared.sim.scenarios import MeasurementConfig
-from shared.sim.touch_world import TouchReading, TouchWorld, _contour_features
+from shared.sim.touch_world import TouchReading, TouchWorld, scalar_contour_features
 from shared.tactile_model import TactileModel
 
 if TYPE_CHECKING:
@@ -114,7 +114,7 @@ class FeaturesNode(Node):
             covariance = self.noise.measurement_covariance(self.model, theta)
             s1, s2 = m.y[:3], m.y[3:]
             k = self.model.intrinsics  # E in Python floats: a tenth of a CasADi call
-            xi = _contour_features(s1, s2, k.f, k.cx, k.cy)
+            xi = scalar_contour_features(s1, s2, k.f, k.cx, k.cy)
         else:
             covariance = np.full((6, 6), np.nan)
             s1 = s2 = np.full(3, np.nan)

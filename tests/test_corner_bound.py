@@ -5,9 +5,12 @@ slowing through it removes that error."""
 from __future__ import annotations
 
 import json
+import math
 
+import casadi as ca
 import pytest
 
+from shared.controllers.corner import TrackedCorner, chord_features
 from tests.helpers import load_benchmark
 
 
@@ -33,3 +36,17 @@ def test_bad_arguments_are_clear_errors(capsys: pytest.CaptureFixture[str]) -> N
         with pytest.raises(SystemExit) as exit_info:
             bound.main(argv)
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_the_bounds_chord_is_the_controllers_corner_model() -> None:
+    bound = load_benchmark("corner_bound")
+    half, corner = 0.0046, math.radians(60.0)
+    x, y, psi = ca.MX.sym("x"), ca.MX.sym("y"), ca.MX.sym("psi")
+    chord = ca.Function("chord", [x, y, psi], list(bound.chord_features(x, y, psi, half, corner)))
+    for px, py, heading in ((-0.003, 0.0002, 0.05), (0.001, 0.0005, 0.3), (-0.001, -0.0003, -0.1)):
+        beta, r = (float(v) for v in chord(px, py, heading))
+        # The vertex (the world's origin) in the sensor's frame, and the outgoing edge's heading.
+        c, s = math.cos(heading), math.sin(heading)
+        tracked = TrackedCorner(-c * px - s * py, s * px - c * py, 0.02, corner, corner - heading)
+        _, _, r_model, beta_model = chord_features(tracked, (-half, half))
+        assert beta == pytest.approx(beta_model, abs=1e-9) and r == pytest.approx(r_model, abs=1e-10)

@@ -19,7 +19,7 @@ def test_the_benchmark_times_every_node_and_each_variant(capsys: pytest.CaptureF
     assert all(v >= 0.0 for v in per_step.values())
     assert result["realtime_factor"] > 0.0 and result["trial"]["simulated_s"] == pytest.approx(1.5)
     assert set(result["estimator_ms_per_step"]) == {"predict", "update", "sensor_twist", "rest"}
-    expected = {"numpy arm", "referee at 25 Hz", "recorded, as vbt run"}
+    expected = {"numpy arm", "referee at 25 Hz", "recorded, as vbt run", "recorded, raw channels only"}
     if not benchmark.ekf_compiled_already():
         expected.add("compiled EKF prediction")
     assert set(result["variants"]) == expected

@@ -280,7 +280,7 @@ def test_fast_contour_operator_matches_the_model(model: TactileModel) -> None:
     for _ in range(50):
         s1 = np.array([rng.uniform(0, 320), rng.uniform(0, 240), rng.uniform(0.017, 0.022)])
         s2 = np.array([rng.uniform(0, 320), rng.uniform(0, 240), rng.uniform(0.017, 0.022)])
-        fast = tw._contour_features(s1, s2, k.f, k.cx, k.cy)
+        fast = tw.scalar_contour_features(s1, s2, k.f, k.cx, k.cy)
         np.testing.assert_allclose(fast, model.contour_features(s1, s2), atol=1e-12)
 
 

@@ -65,6 +65,7 @@ __all__ = [
     "plate",
     "polyline",
     "s_shape",
+    "scalar_contour_features",
     "seam",
     "shoe_last",
     "straight_edge",
@@ -492,10 +493,10 @@ class TouchReading:
     extrapolated: bool = False
 
 
-def _contour_features(s1: np.ndarray, s2: np.ndarray, f: float, cx: float, cy: float) -> np.ndarray:
-    """Scalar port of ``TactileModel.contour_features`` (E), 10x faster than a CasADi call.
-
-    Tested against the model; keep the two in step.
+def scalar_contour_features(s1: np.ndarray, s2: np.ndarray, f: float, cx: float, cy: float) -> np.ndarray:
+    """Scalar port of ``TactileModel.contour_features`` (E), 10x faster than a CasADi call: for
+    the simulator's nodes, which evaluate it at every reading (the touch world, the simulated
+    features). Tested against the model (tests/test_touch_world.py); keep the two in step.
     """
     if s1[0] > s2[0]:
         s1, s2 = s2, s1
@@ -730,7 +731,7 @@ class TouchWorld:
                 s2 = self._edge_point(1, V, self._edge_of(s1, V, rays))
             extrapolated = s1 is not None and s2 is not None
         if s1 is not None and s2 is not None:
-            xi = _contour_features(s1, s2, self._f, self._cx, self._cy)
+            xi = scalar_contour_features(s1, s2, self._f, self._cx, self._cy)
             contact_point = t + axis * xi[3]
             contact = True
         else:
