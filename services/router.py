@@ -20,7 +20,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from shared.bus import BusError, describe_session, exit_watchdog, log, open_session
+from shared.bus import SIGNAL_POLL_S, BusError, describe_session, exit_watchdog, log, open_session
 from shared.pipeline.config import BusConfig
 
 
@@ -53,7 +53,10 @@ def main(bus: BusConfig, listen: list[str] | None = None) -> None:
     try:
         with open_session(bus, "router"):
             log(f"{describe_session(bus, 'router')}")
-            stop.wait()
+            # In slices: a signal the kernel hands to one of Zenoh's threads sets Python's flag
+            # but wakes no untimed wait, and the handler runs only when this thread wakes.
+            while not stop.wait(SIGNAL_POLL_S):
+                pass
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

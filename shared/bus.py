@@ -214,6 +214,11 @@ def describe_session(bus: BusConfig, role: Role) -> str:
     return f"peer listening on {listen}, connecting to {connect}"
 
 
+# The longest a main thread blocks in one wait: CPython runs a signal's handler in the main thread,
+# and a signal the kernel delivers to another thread (Zenoh's) does not interrupt an untimed wait.
+SIGNAL_POLL_S = 0.2
+
+
 def _open_interruptibly(
     config: zenoh.Config, wake: threading.Condition | None, cancelled: Callable[[], bool] | None
 ) -> zenoh.Session:
@@ -244,7 +249,7 @@ def _open_interruptibly(
                 if cancelled is not None and cancelled():
                     box["abandoned"] = True
                     raise OpenCancelledError("opening the session was cancelled")
-                cond.wait()
+                cond.wait(SIGNAL_POLL_S)  # timed: a signal on another thread wakes no untimed wait
     except BaseException:
         with cond:
             box["abandoned"] = True

@@ -841,6 +841,32 @@ def test_signals_end_services_and_router_promptly(robot: str) -> None:
             child.kill()
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="tgkill and /proc/PID/task are Linux's")
+def test_the_router_stops_on_a_signal_that_lands_on_one_of_zenohs_threads() -> None:
+    # The kernel may hand a process's SIGTERM to any of its threads (seen: a router left running
+    # after its supervisor was killed). Python runs the handler in the main thread only, and an
+    # untimed wait there would never wake for it: the router waits in slices (SIGNAL_POLL_S).
+    import ctypes
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    routing = Child(["-m", "services.router", "--listen", endpoint])
+    try:
+        assert routing.wait_for("router listening", 15), routing.seen
+        pid = routing.proc.pid
+        others = [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) != pid]
+        assert others, "a router with no thread but the main one"
+        sys_tgkill = {"x86_64": 234, "aarch64": 131}.get(os.uname().machine)
+        if sys_tgkill is None:
+            pytest.skip(f"tgkill's syscall number on {os.uname().machine} is not written here")
+        libc = ctypes.CDLL(None, use_errno=True)
+        assert libc.syscall(sys_tgkill, pid, max(others), int(signal.SIGTERM)) == 0
+        start = time.monotonic()
+        code = routing.proc.wait(5)
+        assert code == 0 and time.monotonic() - start < 1.5, (code, routing.seen)
+    finally:
+        routing.kill()
+
+
 # --- the router command ----------------------------------------------------------------------------
 
 
