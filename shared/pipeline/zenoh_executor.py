@@ -62,6 +62,7 @@ from pydantic import ValidationError
 
 from shared.bus import (
     LOG_STREAM,
+    SIGNAL_POLL_S,
     AliveWatcher,
     LogPublisher,
     OnceLog,
@@ -403,7 +404,11 @@ class _Executor:
                     deadline = due if deadline is None else min(deadline, due)
                 if deadline is not None and deadline <= now:
                     break
-                self.cond.wait(None if deadline is None else (deadline - now) / NS)
+                # At most SIGNAL_POLL_S: a signal on one of Zenoh's threads wakes no wait, and this
+                # thread (the main one) must wake to run its handler (an input-driven node has no
+                # deadline of its own).
+                wait_s = SIGNAL_POLL_S if deadline is None else min((deadline - now) / NS, SIGNAL_POLL_S)
+                self.cond.wait(wait_s)
             queries = list(self._queries)
             self._queries.clear()
             inputs = []
