@@ -123,19 +123,21 @@ def publish(tool: zenoh.Session, robot: str, feeds: Sequence[Feed], duration_s: 
     ]
     try:
         assert wait_until(lambda: all(p.matched for p in publishers), 10.0)
+        # Counted, not compared in time: (start + k / rate) - start can fall a hair below the
+        # duration in floating point and put one message more (seen in CI: 901 frames, not 900).
+        counts = [round(duration_s * f.rate_hz) for f in feeds]
         start = time.monotonic()
-        due = [(start, i) for i in range(len(feeds))]
+        due = [(start, i) for i in range(len(feeds)) if counts[i] > 0]
         while due:
             t, i = heapq.heappop(due)
-            if t - start >= duration_s:
-                continue
             time.sleep(max(0.0, t - time.monotonic()))
             feed = feeds[i]
             message = feed.messages[len(feed.sent) % len(feed.messages)]
             message.header.stamp_ns = time.time_ns()
             publishers[i].put(message)
             feed.sent.append((message.header.seq, message.header.stamp_ns))
-            heapq.heappush(due, (start + len(feed.sent) / feed.rate_hz, i))
+            if len(feed.sent) < counts[i]:
+                heapq.heappush(due, (start + len(feed.sent) / feed.rate_hz, i))
     finally:
         for p in publishers:
             p.close()
