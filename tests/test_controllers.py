@@ -345,6 +345,36 @@ def test_custom_bounds_are_respected(name: str) -> None:
     assert np.all(twists >= bounds.lower_array - 1e-9) and np.all(twists <= bounds.upper_array + 1e-9)
 
 
+# Off the contour and near the view's edge: r 4 mm, beta -0.7 rad, alpha 0.2 rad, delta near the
+# band's floor; within the authors' box alone the MPC asks 15 times vmax of v_x here.
+FAR_OFF = (4e-3, -0.7, 0.2, 0.0185)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_forward_speed_is_held_within_vmax_either_way(name: str) -> None:
+    vmax = 0.01
+    controller = make_controller(name, MODEL, vmax=vmax)
+    held = controller.config.twist_bounds
+    assert (held.lower[0], held.upper[0]) == (-vmax, vmax)
+    grid = [(r, b, 0.2, d) for r in (-4e-3, 4e-3) for b in (-0.7, 0.7) for d in (0.0185, 0.0215)]
+    for xi0 in [FAR_OFF, *grid]:
+        controller.reset()
+        out = controller.step(0.0, initial_state(np.array(xi0)))
+        assert out.ok and abs(out.twist[0]) <= vmax + 1e-12, (xi0, out.twist)
+    _, outputs = closed_loop(controller, np.array(FAR_OFF), steps=25)
+    assert all(out.ok and abs(out.twist[0]) <= vmax + 1e-12 for out in outputs)
+
+
+def test_the_authors_box_alone_lets_the_mpc_race_ahead() -> None:
+    """What the bound guards against (``bound_forward_speed = false``: the paper's box only)."""
+    controller = make_controller("vbt-mpc", MODEL, vmax=0.01, bound_forward_speed=False)
+    assert controller.config.twist_bounds == controller.config.bounds
+    out = controller.step(0.0, initial_state(np.array(FAR_OFF)))
+    assert out.ok and abs(out.twist[0]) > 5 * 0.01, out.twist
+    with pytest.raises(ValueError, match="bound_forward_speed"):
+        make_controller("ibvs", MODEL, bound_forward_speed="yes")
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_bad_input_gives_invalid_input_and_zero_twist(controllers: dict[str, Controller], name: str) -> None:
     controller = controllers[name]

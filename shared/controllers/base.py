@@ -127,6 +127,10 @@ class ControllerConfig:
     # Corners: slow down before one, turn in place at its vertex (shared/controllers/corner.py); a
     # table of CornerConfig's fields in a config file.
     corners: CornerConfig = field(default_factory=CornerConfig)
+    # v_x within +-vmax (eq. 10's v_x,max) as well as the box: the authors' box lets v_x reach
+    # 1 m/s either way, and an estimate diverging at a slow machine's latency made the MPC use it
+    # all (-1 m/s at vmax 1 cm/s, in contact). False: the box alone, as the paper.
+    bound_forward_speed: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.corners, dict):
@@ -148,6 +152,24 @@ class ControllerConfig:
             raise ValueError(f"vmax {self.vmax} lies outside the v_x bounds {self.bounds.lower[0]}..")
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"dt must be a positive period [s], got {self.dt!r}")
+        if not isinstance(self.bound_forward_speed, bool):
+            raise ValueError(f"bound_forward_speed must be true or false, got {self.bound_forward_speed!r}")
+
+    @property
+    def twist_bounds(self) -> TwistBounds:
+        """The bounds every twist is held to: the box, and v_x within +-vmax where
+        ``bound_forward_speed`` says so."""
+        return self.held_bounds(1.0)
+
+    def held_bounds(self, forward_speed_factor: float) -> TwistBounds:
+        """The box, and v_x within +-``forward_speed_factor`` vmax where ``bound_forward_speed``
+        says so."""
+        if not self.bound_forward_speed:
+            return self.bounds
+        limit = forward_speed_factor * self.vmax
+        lower, upper = list(self.bounds.lower), list(self.bounds.upper)
+        lower[0], upper[0] = max(lower[0], -limit), min(upper[0], limit)
+        return TwistBounds(tuple(lower), tuple(upper))
 
 
 @dataclass(frozen=True, eq=False)
@@ -257,6 +279,7 @@ class Controller(abc.ABC):
             raise ValueError(f"{self.name} needs a {self.config_class.__name__}, got {type(config).__name__}")
         self.model = model
         self.config = config
+        self._twist_bounds = config.twist_bounds
         self._last_twist = np.zeros(N_INPUTS)
         self._last_t: float | None = None
         k = model.intrinsics
@@ -398,7 +421,7 @@ class Controller(abc.ABC):
         v_xd: float,
         predicted: np.ndarray | None,
     ) -> ControlOutput:
-        twist = np.zeros(N_INPUTS) if twist is None else self.config.bounds.clamp(twist)
+        twist = np.zeros(N_INPUTS) if twist is None else self._twist_bounds.clamp(twist)
         if status is not ControlStatus.OK:
             self._on_failure()
         self._last_twist = twist.copy()

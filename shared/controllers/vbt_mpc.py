@@ -101,6 +101,10 @@ def _q_over(scale: tuple[float, ...], gain: tuple[float, ...]) -> tuple[float, .
     return tuple(g / s**2 for g, s in zip(gain, scale, strict=True))
 
 
+# v_x's bound in the QP, as a multiple of vmax (where bound_forward_speed holds it): see _build.
+QP_FORWARD_SPEED_MARGIN = 1.5
+
+
 @dataclass(frozen=True)
 class VbtMpcConfig(ControllerConfig):
     """Weights, constraints and solver of VBT-MPC.
@@ -390,8 +394,12 @@ class VbtMpc(Controller):
         inf = np.inf
         lbx = np.full(nw, -inf)
         ubx = np.full(nw, inf)
-        lbx[self._iu] = cfg.bounds.lower_array[self._free] / self._u_scale
-        ubx[self._iu] = cfg.bounds.upper_array[self._free] / self._u_scale
+        # The free components are the box's (v_x stays one at vmax 0). v_x's bound here is looser
+        # than the clamp's +-vmax on the twist sent: on the contour v_x = v_xd = vmax exactly, and
+        # a bound active at the optimum slowed HPIPM's interior point 2.5 times (1.7 ms a step).
+        held = cfg.held_bounds(QP_FORWARD_SPEED_MARGIN)
+        lbx[self._iu] = held.lower_array[self._free] / self._u_scale
+        ubx[self._iu] = held.upper_array[self._free] / self._u_scale
         lbx[self._is] = 0.0
         self._lbx, self._ubx = lbx, ubx
 
