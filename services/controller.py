@@ -2,8 +2,9 @@
 
 On each estimate it asks the safety monitor whether the arm may move (shared/safety.py: contact,
 band, fresh measurements, a valid state); if so it runs the controller (VBT-MPC, IBVS or the
-decoupled law, by name; with the estimate's curvature and the newest measured corner) and
-publishes its twist, else a zero twist. Each control step also
+decoupled law, by name; with the estimate's curvature, the newest measured corner and the
+latency governor's cap on the forward speed: shared/controllers/governor.py) and publishes its
+twist, else a zero twist. Each control step also
 publishes the safety state. Its timer (``rate_hz``) catches a silent estimator: no estimate for
 three control periods stops the arm within one more. A stop is left automatically in simulation
 (``resume = "auto"``) or only on request (``vbt resume``), and only with a measurement in contact
@@ -28,6 +29,7 @@ from pydantic import Field
 from shared.controllers import CONTROLLERS, Controller, ControlStatus, make_controller
 from shared.controllers.corner import CornerObservation
 from shared.controllers.gains import load_tuned_overrides
+from shared.controllers.governor import LatencyGovernor, LatencyGovernorConfig
 from shared.messages import (
     AppliedTwist,
     ControlStatusName,
@@ -58,6 +60,14 @@ class SafetySection(Strict):
     resume: Literal["auto", "on_request"] = "on_request"
 
 
+class LatencyGovernorSection(Strict):
+    enabled: bool = True  # false: no cap (the paper's behaviour)
+    # Past this latency (capture to control step) the forward speed is capped at vmax times
+    # full_speed_latency_s / latency (shared/controllers/governor.py).
+    full_speed_latency_s: float = Field(0.1, gt=0.0)
+    window_s: float = Field(1.0, gt=0.0)  # the largest latency of this long counts
+
+
 class ControllerNodeConfig(NodeConfig):
     name: ControllerName = "vbt-mpc"
     rate_hz: float = Field(50.0, gt=0.0)
@@ -65,6 +75,7 @@ class ControllerNodeConfig(NodeConfig):
     gains: str | None = None  # a tuned-gains file (vbt tune); None: the shipped ones
     overrides: dict[str, Any] = Field(default_factory=dict)  # the controller's config fields
     safety: SafetySection = SafetySection()
+    latency_governor: LatencyGovernorSection = LatencyGovernorSection()
 
 
 class ControllerNode(Node):
@@ -94,9 +105,14 @@ class ControllerNode(Node):
                 resume=s.resume,
             )
         )
+        g = config.latency_governor
+        full_speed = g.full_speed_latency_s if g.enabled else None
+        self.governor = LatencyGovernor(LatencyGovernorConfig(full_speed, g.window_s))
         self.view: EstimateView | None = None
         self.estimate: FeatureEstimate | None = None
         self.last_measurement_ns: int | None = None  # newest capture applied in a twist
+        self.latency_s: float | None = None  # the governor's, at the last step [s]
+        self.speed_factor = 1.0  # its cap on the forward speed, a share of vmax
         self.steps = 0
         self.stops = 0
         self.solver_failures = 0
@@ -153,7 +169,13 @@ class ControllerNode(Node):
         corner = None
         if estimate.corner is not None and estimate.corner_stamp_ns is not None:
             corner = CornerObservation(np.asarray(estimate.corner), self.seconds(estimate.corner_stamp_ns))
-        out = self.controller.step(t, self.view.x, curvature=estimate.curvature, corner=corner)
+        applied_ns = estimate.applied_measurement_stamp_ns
+        self.governor.observe(t, None if applied_ns is None else self.seconds(applied_ns))
+        self.latency_s, self.speed_factor = self.governor.latency(t), self.governor.factor(t)
+        speed_limit = self.speed_factor * self.controller.config.vmax
+        out = self.controller.step(
+            t, self.view.x, curvature=estimate.curvature, corner=corner, speed_limit=speed_limit
+        )
         self.steps += 1
         if out.status is not ControlStatus.OK:
             self.solver_failures += 1
@@ -207,6 +229,8 @@ class ControllerNode(Node):
             "steps": self.steps,
             "solver_failures": self.solver_failures,
             "vmax_mps": self.controller.config.vmax,
+            "latency_s": None if self.latency_s is None else round(self.latency_s, 4),
+            "speed_factor": round(self.speed_factor, 3),
         }
 
 

@@ -326,10 +326,13 @@ class Controller(abc.ABC):
         x: np.ndarray,
         curvature: float | None = None,
         corner: CornerObservation | None = None,
+        speed_limit: float | None = None,
     ) -> ControlOutput:
         """One control step at time t [s] from the state estimate x = (s1, s2, xi) and, where the
         estimator has one, the contour's curvature under the sensor [1/m] (a controller that
-        predicts uses it; None: it has none) and the newest measured corner (None: none seen)."""
+        predicts uses it; None: it has none), the newest measured corner (None: none seen) and
+        a cap on the desired forward speed from outside [m/s] (the latency governor's; None:
+        vmax's alone)."""
         start = time.perf_counter()
         state = valid_state(x)
         try:
@@ -347,6 +350,11 @@ class Controller(abc.ABC):
         v_xd = desired_forward_speed(state[XI], self.config)
         if curvature is not None and not math.isfinite(curvature):
             return self._finish(None, ControlStatus.INVALID_INPUT, start, v_xd, None)
+        if speed_limit is not None:
+            usable = isinstance(speed_limit, int | float) and math.isfinite(speed_limit) and speed_limit >= 0
+            if not usable:
+                return self._finish(None, ControlStatus.INVALID_INPUT, start, v_xd, None)
+            v_xd = min(v_xd, float(speed_limit))
         cc = self.config.corners
         if cc.enabled:
             tracked = self._corners.update(t, _usable_corner(corner), self._last_twist)
