@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         latencies = [(text, parse_latency(text)) for text in args.latencies_ms]
     except ValueError as error:
         parser.error(str(error))
-    if args.trials is not None and args.trials < 1:
+    if args.trials < 1:
         parser.error("--trials: at least 1")
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -9,6 +9,7 @@ leaving out the first (cold) step, which is reported apart. "codegen" says what 
 machine compiles (seconds, in "build s"); later ones load the cached library.
 
     .venv/bin/python benchmarks/mpc_step_quick.py [--steps 150] [--solvers rti sqp ipopt] [--no-codegen]
+        [--qp-vx-margin 1.0]
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import time
 
 import numpy as np
 
-from shared.controllers import VbtMpc, make_controller
+from shared.controllers import VbtMpc, make_controller, vbt_mpc
 from shared.tactile_model import XI, TactileModel
 
 
@@ -54,7 +55,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=150, help="closed-loop steps per solver (50 Hz)")
     parser.add_argument("--solvers", nargs="+", default=["rti", "sqp", "ipopt"])
     parser.add_argument("--no-codegen", action="store_true", help="interpreted CasADi functions only")
+    parser.add_argument(
+        "--qp-vx-margin",
+        type=float,
+        default=None,
+        help="v_x's bound in the QP as a multiple of vmax (shipped: 1.5; 1.0 is the clamp's own, active "
+        "on the contour)",
+    )
     args = parser.parse_args()
+    if args.qp_vx_margin is not None:
+        if not args.qp_vx_margin > 0:
+            parser.error("--qp-vx-margin must be positive")
+        vbt_mpc.QP_FORWARD_SPEED_MARGIN = args.qp_vx_margin  # read when each controller is built
     model = TactileModel()
     xi0 = np.array([1.5e-3, 0.4, -0.1, 0.0212])
     print(f"VBT-MPC step, N = 25, dt = 0.02 s, {args.steps} closed-loop steps from xi0 = {xi0.tolist()}")

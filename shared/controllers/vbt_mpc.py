@@ -396,7 +396,7 @@ class VbtMpc(Controller):
         ubx = np.full(nw, inf)
         # The free components are the box's (v_x stays one at vmax 0). v_x's bound here is looser
         # than the clamp's +-vmax on the twist sent: on the contour v_x = v_xd = vmax exactly, and
-        # a bound active at the optimum slowed HPIPM's interior point 2.5 times (1.7 ms a step).
+        # a bound active at the optimum slowed HPIPM 2 to 5 times (mpc_step_quick.py --qp-vx-margin).
         held = cfg.held_bounds(QP_FORWARD_SPEED_MARGIN)
         lbx[self._iu] = held.lower_array[self._free] / self._u_scale
         ubx[self._iu] = held.upper_array[self._free] / self._u_scale
