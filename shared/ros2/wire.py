@@ -221,7 +221,8 @@ class Entity:
             mangle(self.node),
         ]
         if (self.kind is EntityKind.NODE) != (self.topic is None):
-            raise ValueError(f"a {self.kind.name.lower()} token {'has no' if self.topic else 'needs a'} topic")
+            what = "has no" if self.topic else "needs a"
+            raise ValueError(f"a {self.kind.name.lower()} token {what} topic")
         if self.topic is not None:
             t = self.topic
             parts += [mangle(t.name), dds_type(t.ros_type), mangle(t.type_hash), qos_field(t.qos)]
@@ -254,7 +255,8 @@ def parse_token(key: str) -> Entity:
     else:
         if len(parts) != 13:
             raise ValueError(f"a {kind.name.lower()}'s token has 13 parts, got {len(parts)}: {key!r}")
-        topic = Topic(demangle(parts[9]), _ros_type(parts[10]), demangle(parts[11]), parse_qos_field(parts[12]))
+        qos = parse_qos_field(parts[12])
+        topic = Topic(demangle(parts[9]), _ros_type(parts[10]), demangle(parts[11]), qos)
     namespace = demangle(parts[7])
     enclave = demangle(parts[6])
     return Entity(
