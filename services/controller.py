@@ -14,8 +14,8 @@ The controller is told the twist the bridge actually applied (after its clamp, o
 controller with memory (VBT-MPC's warm start) never builds on a twist the arm did not get.
 
 Inputs: ``estimate`` (FeatureEstimate, estimator/estimate), ``applied_twist`` (AppliedTwist,
-bridge/applied_twist). Outputs: ``twist`` (TwistCommand), ``safety`` (SafetyStatus). Request:
-``resume``.
+bridge/applied_twist). Outputs: ``twist`` (TwistCommand), ``safety`` (SafetyStatus). Requests:
+``resume`` and ``stop`` (an operator's, held until a resume).
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ class ControllerNode(Node):
         "twist": Output(TwistCommand, StreamKind.COMMAND),
         "safety": Output(SafetyStatus),
     }
-    requests = ("resume",)
+    requests = ("resume", "stop")
 
     def __init__(self, config: ControllerNodeConfig, controller: Controller) -> None:
         super().__init__(config.rate_hz, config.inputs)
@@ -133,6 +133,9 @@ class ControllerNode(Node):
         return self._publish(now_ns, verdict, np.zeros(6), None)
 
     def on_request(self, name: str, now_ns: int) -> dict[str, Any]:
+        if name == "stop":  # an operator's: the next step publishes STOPPED and a zero twist
+            self.safety.operator_stop(self.seconds(now_ns))
+            return {"mode": self.safety.mode.value, "stopped": True}
         if name != "resume":
             return super().on_request(name, now_ns)
         t = self.seconds(now_ns)

@@ -42,6 +42,7 @@ class StopReason(enum.StrEnum):
     NO_ESTIMATE = "no_estimate"  # the estimator fell silent
     INVALID_ESTIMATE = "invalid_estimate"  # NaN, infinity or an impossible state
     SOLVER_FAILURE = "solver_failure"
+    OPERATOR = "operator"  # an operator's stop (the stop service): held until an operator's resume
 
 
 class Verdict(enum.StrEnum):
@@ -128,6 +129,16 @@ class SafetyMonitor:
         self.since = 0.0
         self.has_run = False
         self._resume_requested_t: float | None = None
+        self._operator_stop_t: float | None = None  # an operator's stop not yet resumed
+
+    def operator_stop(self, t: float) -> Transition | None:
+        """An operator's stop at time t: STOPPED until an operator's resume request, whatever
+        ``resume`` says (an automatic resume would undo the operator's stop at the next frame)."""
+        self._operator_stop_t = t
+        if self.mode is SafetyMode.STOPPED:
+            self.reason = StopReason.OPERATOR
+            return None
+        return self._enter(t, SafetyMode.STOPPED, StopReason.OPERATOR)
 
     def request_resume(self, t: float) -> None:
         """An operator's resume request at time t (needed with ``resume="on_request"``)."""
@@ -137,6 +148,9 @@ class SafetyMonitor:
         """Why a stopped controller may not resume now (None: it may)."""
         if self.mode is not SafetyMode.STOPPED:
             return None
+        stop_t = self._operator_stop_t
+        if stop_t is not None and (self._resume_requested_t is None or self._resume_requested_t < stop_t):
+            return "stopped by an operator: waiting for a resume request"
         if verdict is not Verdict.OK:
             return f"the stop condition holds: {verdict.value}"
         if last_contact_t is None or last_contact_t <= self.since:
@@ -177,6 +191,7 @@ class SafetyMonitor:
         self.mode, self.reason, self.since = mode, reason, t
         if mode is SafetyMode.RUNNING:
             self.has_run = True
+            self._operator_stop_t = None
         return Transition(t, mode, reason)
 
     @property

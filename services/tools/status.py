@@ -21,7 +21,8 @@ import sys
 from typing import Any
 
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
-from shared.bus import BusError, alive_services, open_session, query_all_health, request
+from services.tools.operator import operator_request
+from shared.bus import BusError, alive_services, open_session, query_all_health
 from shared.messages import Health
 
 TOOL_TIMEOUT_S = 2.0
@@ -136,24 +137,18 @@ def cmd_resume(args: argparse.Namespace) -> int:
         graph = _tool_graph(args.config)
         check_router(graph)
         with open_session(graph.bus, "tool") as session:
-            answer = request(session, graph.robot, "controller", "resume", args.timeout)
+            result = operator_request(session, graph.robot, "resume", args.timeout)
     except ValueError as error:
         print(f"vbt resume: {error}", file=sys.stderr)
         return 2
     except (BusError, TimeoutError) as error:
         print(f"vbt resume: {error}", file=sys.stderr)
         return 1
-    if "error" in answer:
-        print(f"vbt resume: the controller failed: {answer['error']}", file=sys.stderr)
+    if "error" in result.answer:
+        print(f"vbt resume: {result.message}", file=sys.stderr)
         return 1
-    if answer.get("resumes"):
-        print("resumed: the controller moves the arm again")
-        return 0
-    if answer.get("mode") == "running":
-        print("the controller is running: nothing to resume")
-        return 0
-    print(f"not resumed ({answer.get('mode')}): {answer.get('blocked_by')}")
-    return 1
+    print(result.message)
+    return 0 if result.success else 1
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
