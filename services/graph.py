@@ -8,7 +8,8 @@ node of each service; the same nodes run in one process on simulated time (``vbt
 :func:`services.tools.run.run_trial`) or one per process over Zenoh (``vbt service``, ``vbt up``).
 
 Graph order (the in-process executor's order at one instant, and the supervisor's start order):
-bridge, sensor, segmenter, features, estimator, controller, referee, logger.
+bridge, sensor, segmenter, features, estimator, controller, referee, logger, ros2 (off by default:
+``config/ros2.toml`` turns it on).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from services.estimator import EstimatorConfig
 from services.features import FeaturesConfig
 from services.logger import LoggerConfig
 from services.referee import RefereeConfig
+from services.ros2 import Ros2Config
 from services.segmenter import SegmenterConfig
 from services.sensor import SensorConfig
 from shared.messages import Message
@@ -39,7 +41,9 @@ from shared.tactile_model import TactileModel
 from shared.tomlconfig import read_toml, validate_toml
 from vbt_config import CONFIG_DIR
 
-SERVICES = ("bridge", "sensor", "segmenter", "features", "estimator", "controller", "referee", "logger")
+SERVICES = (
+    "bridge", "sensor", "segmenter", "features", "estimator", "controller", "referee", "logger", "ros2",
+)  # fmt: skip
 SIMULATION_ONLY = ("features", "referee")
 DEFAULT_GRAPH = CONFIG_DIR / "sim.toml"
 FEATURE_GRAPH = CONFIG_DIR / "sim-features.toml"
@@ -83,6 +87,7 @@ class GraphConfig(Strict):
     controller: ControllerNodeConfig = ControllerNodeConfig()
     referee: RefereeConfig = RefereeConfig()
     logger: LoggerConfig = LoggerConfig()
+    ros2: Ros2Config = Ros2Config()
 
     @field_validator("robot")
     @classmethod
@@ -218,7 +223,7 @@ class GraphConfig(Strict):
 
 
 def node_class(name: str) -> type[Node]:
-    from services import bridge, controller, estimator, features, logger, referee, segmenter, sensor
+    from services import bridge, controller, estimator, features, logger, referee, ros2, segmenter, sensor
 
     classes: dict[str, type[Node]] = {
         "bridge": bridge.BridgeNode,
@@ -229,6 +234,7 @@ def node_class(name: str) -> type[Node]:
         "controller": controller.ControllerNode,
         "referee": referee.RefereeNode,
         "logger": logger.LoggerNode,
+        "ros2": ros2.Ros2Node,
     }
     return classes[name]
 
@@ -264,7 +270,7 @@ NodeFactory = Callable[[GraphConfig, TactileModel], Node]
 
 def build_node(name: str, graph: GraphConfig, model: TactileModel | None = None) -> Node:
     """The node of one service of the graph (``model`` is shared in one process)."""
-    from services import bridge, controller, estimator, features, logger, referee, segmenter, sensor
+    from services import bridge, controller, estimator, features, logger, referee, ros2, segmenter, sensor
 
     model = model or TactileModel()
     if name == "bridge":
@@ -283,6 +289,8 @@ def build_node(name: str, graph: GraphConfig, model: TactileModel | None = None)
         return referee.build(graph, model)
     if name == "logger":
         return logger.build(graph)
+    if name == "ros2":
+        return ros2.build(graph)
     raise ValueError(f"unknown service {name!r}; the services are {', '.join(SERVICES)}")
 
 
