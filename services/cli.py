@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "services.tools.experiments",
     "services.tools.perception_cli",
     "services.tools.recording_cli",
+    "services.tools.ros2_export",
     "services.tools.replay",
     "services.tools.report",
     "services.tools.bringup",
