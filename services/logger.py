@@ -59,6 +59,7 @@ import lz4.frame
 import numpy as np
 from pydantic import Field
 
+from services.live_control import LiveControl, SessionOperator
 from shared.foxglove_views import ViewChannel, ViewMessage, Views
 from shared.mcap_writer import LeanMcapWriter
 from shared.messages import LogLine, Message, MessageError, ServiceState
@@ -113,9 +114,18 @@ class _LiveView:
     """The view channels served over Foxglove's WebSocket protocol: foxglove-sdk's server, on a
     context of its own (so that two loggers in one process, as in tests, never share channels)."""
 
-    def __init__(self, host: str, port: int, name: str) -> None:
+    def __init__(self, host: str, port: int, name: str, control: LiveControl | None = None) -> None:
         self.context = foxglove.Context()
-        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
+        self.control = control
+        extra: dict[str, Any] = {}
+        if control is not None:  # Stop, Resume and the graph's parameters (services/live_control.py)
+            extra = {
+                "capabilities": list(control.capabilities),
+                "server_listener": control,
+                "services": control.services,
+                "supported_encodings": ["json"],
+            }
+        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context, **extra)
         self.port = self.server.port
         self._channels: dict[str, Any] = {}
         self.sent = 0
@@ -141,6 +151,8 @@ class _LiveView:
                 channel.close()
         finally:
             self.server.stop()
+            if self.control is not None:
+                self.control.close()
 
 
 class LoggerNode(Node):
@@ -154,6 +166,7 @@ class LoggerNode(Node):
         stream_types: Mapping[str, type[Message]],
         metadata: Mapping[str, str],
         contour: tuple[np.ndarray, bool] | None = None,
+        control: LiveControl | None = None,
     ) -> None:
         # The timer only checks the open chunk's age: ten times per chunk_max_s by default.
         rate = config.rate_hz or min(AGE_CHECKS_PER_CHUNK / config.chunk_max_s, 100.0)
@@ -172,6 +185,7 @@ class LoggerNode(Node):
         self._streams: dict[str, _Stream] = {}  # every stream seen, in order (for the next file)
         self._views = Views(contour)
         self._live: _LiveView | None = None
+        self._control = control  # the live view's Stop, Resume and parameters
         self._live_scene_ns: int | None = None  # when the live view last sent the contour
         self._next_n = 0  # the file number to try next
         self._chunk_bytes = 0  # the open chunk's messages, uncompressed
@@ -197,9 +211,8 @@ class LoggerNode(Node):
     def on_start(self, now_ns: int) -> Emits:
         if self.config.foxglove_port is not None:
             try:
-                self._live = _LiveView(
-                    self.config.foxglove_host, self.config.foxglove_port, f"vbt-mpc {self.robot}"
-                )
+                host, port = self.config.foxglove_host, self.config.foxglove_port
+                self._live = _LiveView(host, port, f"vbt-mpc {self.robot}", self._control)
             except Exception as error:  # the port in use, say: the recording matters more
                 self.live_error = (
                     f"live view on {self.config.foxglove_host}:{self.config.foxglove_port}: {error}"
@@ -514,7 +527,12 @@ def build(graph: GraphConfig) -> LoggerNode:
     contour = (
         scenario_contour(graph) if graph.logger.views or graph.logger.foxglove_port is not None else None
     )
-    return LoggerNode(graph.logger, graph.robot, graph.stream_types, recording_metadata(graph), contour)
+    control = None
+    if graph.logger.foxglove_port is not None:
+        operator = SessionOperator(graph.bus, graph.robot)
+        control = LiveControl(graph.robot, graph.model_dump(mode="json"), operator)
+    metadata = recording_metadata(graph)
+    return LoggerNode(graph.logger, graph.robot, graph.stream_types, metadata, contour, control)
 
 
 def keep_large_buffers() -> None:

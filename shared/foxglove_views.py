@@ -12,7 +12,9 @@ of each message beside its raw bytes. :class:`Views` turns one recorded message 
 - ``/sensor/frame/rgb`` and ``/sensor/frame/depth``: ``foxglove.RawImage`` (rgb8, and 32FC1 in
   metres), frame id ``gelsight``.
 - ``/tf``: ``foxglove.FrameTransforms``, base -> sensor from the joint states through
-  :class:`~shared.kinematics.Gen3Kinematics`, at most ``tf_max_hz`` (by capture stamp).
+  :class:`~shared.kinematics.Gen3Kinematics`, and sensor -> gelsight (the identity: the images'
+  frame is the sensor camera's), at most ``tf_max_hz`` (by capture stamp). The ros2 service's
+  ``/tf`` names the same frames: one frame tree for every view.
 - ``/scene``: ``foxglove.SceneUpdate`` with the contour as a line strip in the base frame
   (:meth:`Views.scene`; the logger writes it at the start of each file).
 - ``/log``: ``foxglove.Log``, every service's log lines (:class:`~shared.messages.LogLine`).
@@ -565,18 +567,32 @@ def _frame_pixels(payload: bytes) -> tuple[int, int, int, bytes, bytes | None] |
     return stamp, h, w, pixels, depth
 
 
-def frame_transform(T: np.ndarray, stamp_ns: int, parent: str, child: str) -> bytes:
-    """A 4 x 4 transform (the child frame in the parent) as ``foxglove.FrameTransforms``."""
+def _frame_transform(T: np.ndarray, stamp_ns: int, parent: str, child: str) -> Any:
     x, y, z, w = quaternion(T[:3, :3])
     tx, ty, tz = (float(v) for v in T[:3, 3])
-    transform = fg.FrameTransform(
+    return fg.FrameTransform(
         timestamp=_timestamp(stamp_ns),
         parent_frame_id=parent,
         child_frame_id=child,
         translation=fg.Vector3(x=tx, y=ty, z=tz),
         rotation=fg.Quaternion(x=x, y=y, z=z, w=w),
     )
-    return fg.FrameTransforms(transforms=[transform]).encode()
+
+
+def frame_transform(T: np.ndarray, stamp_ns: int, parent: str, child: str) -> bytes:
+    """A 4 x 4 transform (the child frame in the parent) as ``foxglove.FrameTransforms``."""
+    return fg.FrameTransforms(transforms=[_frame_transform(T, stamp_ns, parent, child)]).encode()
+
+
+def sensor_transforms(T_BC: np.ndarray, stamp_ns: int) -> bytes:
+    """The frame tree of every view: base -> sensor (T_BC) and sensor -> gelsight, the identity
+    (the tactile images are the pictures of the camera whose frame is C), so that a panel that
+    places an image by its frame id finds "gelsight" in the same tree as the arm."""
+    transforms = [
+        _frame_transform(T_BC, stamp_ns, BASE_FRAME, SENSOR_FRAME),
+        _frame_transform(np.eye(4), stamp_ns, SENSOR_FRAME, IMAGE_FRAME),
+    ]
+    return fg.FrameTransforms(transforms=transforms).encode()
 
 
 def contour_scene(points: np.ndarray, closed: bool, stamp_ns: int) -> bytes:
@@ -714,7 +730,7 @@ class Views:
             self._kinematics = Gen3Kinematics()
         T = self._kinematics.sensor_pose(q)
         channel = self._channel(TF_TOPIC, lambda: _protobuf_channel(TF_TOPIC, fg.FrameTransforms))
-        data = frame_transform(T, stamp, BASE_FRAME, SENSOR_FRAME)
+        data = sensor_transforms(T, stamp)
         return ViewMessage(channel, data, publish_time_ns, self._next(TF_TOPIC))
 
     def scene(self, stamp_ns: int, numbered: bool = True) -> ViewMessage | None:
