@@ -431,7 +431,8 @@ def check_tf_and_scene(
         # One frame tree for every view: base -> sensor, and sensor -> gelsight (the images' frame).
         transform, image_frame = message.subs("transforms", "foxglove.FrameTransform")
         assert transform.text("parent_frame_id") == "base" and transform.text("child_frame_id") == "sensor"
-        assert (image_frame.text("parent_frame_id"), image_frame.text("child_frame_id")) == ("sensor", "gelsight")
+        image_parent, image_child = image_frame.text("parent_frame_id"), image_frame.text("child_frame_id")
+        assert (image_parent, image_child) == ("sensor", "gelsight")
         assert image_frame.sub("rotation", "foxglove.Quaternion").double("w") == 1.0
         log_time, state = states[transform.stamp_ns()]
         assert (record.log_time, record.publish_time) == (log_time, state.header.stamp_ns)
