@@ -414,3 +414,28 @@ def test_a_plain_zenoh_client_calling_stop_stops_the_arm(
         assert wait_until(lambda: statuses[-1].mode is SafetyMode.RUNNING, 20.0), statuses[-1]
     assert ros2_node.link.counts.requests == {"stop": 1, "resume": 2}
     assert ros2_node.link.counts.refused == {"stop": 0, "resume": 1}
+
+
+def test_a_one_process_trial_refuses_the_ros2_service(robot: str) -> None:
+    from services.tools.run import SimTrial
+
+    graph = ros2_graph(robot, BusConfig(), base=FEATURE_GRAPH.name)
+    with pytest.raises(ValueError, match="vbt up"):
+        SimTrial(graph)
+
+
+def test_the_speed_benchmark_prints_one_json_line(
+    capsys: pytest.CaptureFixture[str], monkeypatch: Any
+) -> None:
+    import json
+    import sys
+
+    from tests.helpers import load_benchmark
+
+    bench = load_benchmark("ros2_speed")
+    monkeypatch.setattr(sys, "argv", ["ros2_speed.py", "--repeats", "10"])
+    bench.main()
+    (line,) = capsys.readouterr().out.splitlines()
+    result = json.loads(line)
+    assert set(result["streams"]) == {"frame", "joint_state", "twist", "estimate"}
+    assert all(s["ros2_us"] > 0 and s["msgpack_us"] > 0 for s in result["streams"].values())

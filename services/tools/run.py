@@ -53,6 +53,8 @@ class SimTrial:
     def __init__(self, graph: GraphConfig, wire: bool = False) -> None:
         if "referee" not in graph.nodes:
             raise ValueError("a simulated trial needs the referee in the graph's nodes")
+        if "ros2" in graph.nodes:  # its link is a Zenoh session: there is no bus in one process
+            raise ValueError("the ros2 service speaks to ROS 2 over Zenoh: run this graph with `vbt up`")
         self.graph = graph
         self.sim = graph.require_simulation("a simulated trial")
         self.scenario = self.sim.load_scenario()
