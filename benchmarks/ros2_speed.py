@@ -3,24 +3,24 @@ serializing them to CDR (shared/ros2/convert.py, rosbags), against the pipeline'
 encode + decode of the same message, measured in the same run (the ratio is what a loaded
 machine moves least), and the share of one core at the pipeline's rates.
 
-    .venv/bin/python benchmarks/ros2_speed.py [--repeats 500] [--distro kilted]
+    .venv/bin/python benchmarks/ros2_speed.py [--repeats 500] [--distro kilted] [--write docs/ros2.md]
 
 Prints one line of JSON: per stream the median time per message [us], the baseline's, their
-ratio, and the core share at the stream's rate; the CPU model, cores and load average.
+ratio, and the core share at the stream's rate, with where it ran (machine_info). ``--write``
+puts the table, under its provenance header, in the page's ``ros2-speed`` section.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
 
 import numpy as np
 
+from services.tools.provenance import machine_info, write_section
 from shared.messages import (
     FeatureEstimate,
     Header,
@@ -37,17 +37,6 @@ from shared.ros2.types import ros_types
 # The streams' rates in config/ros2.toml [Hz]: frames (the Mini), joint states (the bridge), the
 # controller's twists and the estimator's estimates.
 RATES_HZ = {"frame": 15.0, "joint_state": 125.0, "twist": 50.0, "estimate": 50.0}
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def messages() -> dict[str, Message]:
@@ -85,6 +74,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=500)
     parser.add_argument("--distro", choices=("kilted", "jazzy"), default="kilted")
+    parser.add_argument("--write", metavar="PAGE", default=None, help="put the table in this Markdown page")
     args = parser.parse_args()
     types = ros_types(args.distro)
     converter = Converter(types)  # /tf with every joint state: the most it costs
@@ -110,19 +100,30 @@ def main() -> None:
             "core_share_at_rate": round(share, 4),
             "rate_hz": RATES_HZ[name],
         }
-    print(
-        json.dumps(
-            {
-                "benchmark": "ros2_speed",
-                "distro": args.distro,
-                "streams": out,
-                "core_share_total": round(total, 4),
-                "cpu": cpu_model(),
-                "cores": os.cpu_count(),
-                "load_1m": round(os.getloadavg()[0], 2),
-            }
-        )
-    )
+    info = machine_info()
+    line = {
+        "benchmark": "ros2_speed",
+        "distro": args.distro,
+        "streams": out,
+        "core_share_total": round(total, 4),
+    }
+    print(json.dumps({**line, **info}))
+    if args.write:
+        rows = [
+            "| stream | rate [Hz] | ros2 service [us] | msgpack encode + decode [us] | ratio "
+            "| share of a core |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for name, r in out.items():
+            assert isinstance(r, dict)
+            rows.append(
+                f"| {name} | {r['rate_hz']:g} | {r['ros2_us']} | {r['msgpack_us']} | {r['ratio']} "
+                f"| {100 * r['core_share_at_rate']:.2f} % |"
+            )
+        rows.append(f"\nAll four at their rates: {100 * total:.2f} % of one core (conversion and CDR only).")
+        flags = f"--repeats {args.repeats} --distro {args.distro} --write {args.write}"
+        command = f"python benchmarks/ros2_speed.py {flags}"
+        write_section(args.write, "ros2-speed", "\n".join(rows), command)
 
 
 if __name__ == "__main__":
