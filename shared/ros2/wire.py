@@ -1,4 +1,5 @@
-"""rmw_zenoh's wire format (ROS 2 Kilted; Jazzy's rmw_zenoh 0.2.5 and later speak the same).
+"""rmw_zenoh's wire format (ROS 2 Kilted, and Jazzy from rmw_zenoh 0.2.5: Jazzy's 0.2.3 and older
+serialized the attachment differently, a wire-breaking change rmw_zenoh made in 0.2.4).
 
 What a ROS 2 machine running rmw_zenoh expects to see on a Zenoh router, so that the pipeline's
 streams appear to it as topics and its operator services as ROS services:
