@@ -67,6 +67,8 @@ def namespace_of(robot: str, config: Ros2Config) -> str:
 
 
 class Link(Protocol):
+    """What the node needs of its link (services/ros2_link.py has the Zenoh one)."""
+
     def open(self) -> None: ...
     def publish(self, topic_id: str, payload: bytes, now_ns: int) -> None: ...
     def published(self) -> dict[str, int]: ...
@@ -134,11 +136,14 @@ class Ros2Node(Node):
         self.link.close()
 
     def health_state(self) -> ServiceState:
-        return (
-            ServiceState.DEGRADED
-            if self.unconvertible or getattr(self.link, "errors", None)
-            else ServiceState.READY
-        )
+        # A message that could not be converted is a handler's fault, in health's errors and
+        # counted; the link's recent trouble (a refused request, a failed reply) reads DEGRADED.
+        troubled = getattr(self.link, "troubled", None)
+        return ServiceState.DEGRADED if troubled is not None and troubled() else ServiceState.READY
+
+    @property
+    def errors(self) -> list[str]:
+        return [*super().errors, *getattr(self.link, "errors", [])][-self.MAX_ERRORS :]
 
     def health_details(self) -> dict[str, float | int | str | bool | None]:
         details: dict[str, Any] = {

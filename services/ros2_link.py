@@ -37,6 +37,7 @@ from shared.ros2.types import TRIGGER, TRIGGER_REQUEST, TRIGGER_RESPONSE, RosTyp
 
 MAX_REQUEST_BYTES = 64  # a Trigger request is 5 bytes of CDR
 MAX_PENDING_REQUESTS = 16  # beyond, answered "busy" at once
+DEGRADED_WINDOW_S = 10.0  # a problem this recent reads DEGRADED in health
 ROS_SERVICES = ("stop", "resume")
 Operator = Callable[[zenoh.Session, str], Any]  # (session, "stop" | "resume") -> OperatorAnswer
 
@@ -94,6 +95,7 @@ class ZenohRos2Link:
         self.request_timeout_s = request_timeout_s
         self.counts = LinkCounts()
         self.errors: list[str] = []
+        self._last_error_t: float | None = None
         self.session: zenoh.Session | None = None
         self.zid = ""
         self._stack = contextlib.ExitStack()
@@ -286,3 +288,9 @@ class ZenohRos2Link:
 
     def _error(self, text: str) -> None:
         self.errors = [*self.errors[-7:], text[:300]]
+        self._last_error_t = time.monotonic()
+
+    def troubled(self, window_s: float = DEGRADED_WINDOW_S) -> bool:
+        """Whether something went wrong in the last ``window_s`` (a refused request, a failed
+        diagnostics round or reply): the node's health reads DEGRADED for that long."""
+        return self._last_error_t is not None and time.monotonic() - self._last_error_t < window_s

@@ -141,8 +141,11 @@ class SafetyMonitor:
         return self._enter(t, SafetyMode.STOPPED, StopReason.OPERATOR)
 
     def request_resume(self, t: float) -> None:
-        """An operator's resume request at time t (needed with ``resume="on_request"``)."""
+        """An operator's resume request at time t (needed with ``resume="on_request"``); it also
+        lifts an operator's stop made before it (the other stop conditions still hold)."""
         self._resume_requested_t = t
+        if self._operator_stop_t is not None and t >= self._operator_stop_t:
+            self._operator_stop_t = None
 
     def resume_blocker(self, verdict: Verdict | StopReason, last_contact_t: float | None) -> str | None:
         """Why a stopped controller may not resume now (None: it may)."""
@@ -167,7 +170,8 @@ class SafetyMonitor:
         """Apply the verdict at time t; the transition if the mode changed (resumes included)."""
         if isinstance(verdict, StopReason):
             if self.mode is SafetyMode.STOPPED:
-                self.reason = verdict  # still stopped; report what blocks now
+                if self._operator_stop_t is None:  # an operator's stop blocks first, and says so
+                    self.reason = verdict  # still stopped; report what blocks now
                 return None
             return self._enter(t, SafetyMode.STOPPED, verdict)
         if verdict is Verdict.WAIT:

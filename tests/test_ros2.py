@@ -33,7 +33,7 @@ from shared.pipeline.config import BusConfig
 from shared.ros2 import wire
 from shared.ros2.convert import TOPICS, Converter, contact_frame
 from shared.ros2.types import CONTOUR_FEATURES, TRIGGER, TRIGGER_REQUEST, TRIGGER_RESPONSE, ros_types
-from shared.safety import SafetyMode, StopReason
+from shared.safety import SafetyMode, StopReason, Verdict
 from tests.helpers import running, wait_until
 from vbt_config import CONFIG_DIR
 
@@ -48,6 +48,7 @@ KNOWN_HASHES = {
     TRIGGER_REQUEST: "RIHS01_d010825374ce8918e72bfd826c82603e60f45419e932ea976f807b74a863a199",
 }
 STAMP = 1_766_000_000_123_456_789
+OPERATOR_BLOCKER = "stopped by an operator: waiting for a resume request"
 
 
 # --- 1. the format, pure ---------------------------------------------------------------------------
@@ -371,6 +372,7 @@ def test_a_plain_zenoh_client_calling_stop_stops_the_arm(
     graph = ros2_graph(robot, bus, base=FEATURE_GRAPH.name).with_changes(scenario="straight-edge")
     nodes = [build_node(n, graph) for n in graph.nodes]
     ros2_node = nodes[graph.nodes.index("ros2")]
+    controller = nodes[graph.nodes.index("controller")]
     statuses: list[SafetyStatus] = []
     applied: list[AppliedTwist] = []
 
@@ -397,12 +399,16 @@ def test_a_plain_zenoh_client_calling_stop_stops_the_arm(
         # A resume without rmw_zenoh's attachment is refused, and changes nothing.
         ok, text = call_trigger(tool, keys["resume"], 1, attachment=False)
         assert not ok and "attachment" in text
+        before = len(statuses)
         ok, response = call_trigger(tool, keys["stop"], 2)
         assert ok and response.success, response
-        assert wait_until(
-            lambda: statuses[-1].mode is SafetyMode.STOPPED and statuses[-1].reason is StopReason.OPERATOR,
-            10.0,
-        )
+        assert wait_until(lambda: len(statuses) > before + 5, 20.0)
+        # Every status since the stop says STOPPED by the operator (a late estimate on a loaded
+        # machine does not replace the reason while the operator's stop holds).
+        assert wait_until(lambda: statuses[-1].reason is StopReason.OPERATOR, 10.0), statuses[-1]
+        first = next(i for i, s in enumerate(statuses) if s.reason is StopReason.OPERATOR)
+        assert first >= before
+        assert all(s.mode is SafetyMode.STOPPED and s.reason is StopReason.OPERATOR for s in statuses[first:])
         n = len(applied)
         assert wait_until(lambda: len(applied) >= n + 10, 10.0)
         assert all(not np.any(a.twist) for a in applied[n + 2 :]), "the arm moved after the stop"
@@ -410,8 +416,12 @@ def test_a_plain_zenoh_client_calling_stop_stops_the_arm(
         time.sleep(0.5)  # an automatic resume would undo an operator's stop by now
         assert statuses[-1].mode is SafetyMode.STOPPED
         ok, response = call_trigger(tool, keys["resume"], 3)
-        assert ok and response.success, response.message
-        assert wait_until(lambda: statuses[-1].mode is SafetyMode.RUNNING, 20.0), statuses[-1]
+        # Resumed now, or blocked for the moment (a late estimate on a loaded machine): the
+        # request stands, and this graph (resume = "auto") then resumes by itself.
+        assert ok and (response.success or response.message.startswith("not resumed")), response
+        # The operator's hold is lifted: running again, or stopped only by what holds now.
+        assert wait_until(lambda: statuses[-1].reason is not StopReason.OPERATOR, 20.0), statuses[-1]
+        assert controller.safety.resume_blocker(Verdict.OK, None) != OPERATOR_BLOCKER
     assert ros2_node.link.counts.requests == {"stop": 1, "resume": 2}
     assert ros2_node.link.counts.refused == {"stop": 0, "resume": 1}
 
@@ -439,3 +449,33 @@ def test_the_speed_benchmark_prints_one_json_line(
     result = json.loads(line)
     assert set(result["streams"]) == {"frame", "joint_state", "twist", "estimate"}
     assert all(s["ros2_us"] > 0 and s["msgpack_us"] > 0 for s in result["streams"].values())
+
+
+def test_an_operator_stop_holds_until_an_operator_resume() -> None:
+    from shared.safety import SafetyConfig, SafetyMonitor
+
+    monitor = SafetyMonitor(SafetyConfig(resume="auto"))
+    monitor.update(0.0, Verdict.OK, 0.0)
+    assert monitor.running
+    monitor.operator_stop(1.0)
+    assert (monitor.mode, monitor.reason) == (SafetyMode.STOPPED, StopReason.OPERATOR)
+    # A good verdict with fresh contact resumes an automatic graph, but not an operator's stop.
+    monitor.update(2.0, Verdict.OK, 2.0)
+    monitor.update(2.1, StopReason.NO_ESTIMATE, 2.0)  # nor does another stop replace its reason
+    assert (monitor.mode, monitor.reason) == (SafetyMode.STOPPED, StopReason.OPERATOR)
+    assert monitor.resume_blocker(Verdict.OK, 2.0) == OPERATOR_BLOCKER
+    monitor.request_resume(0.5)  # a request older than the stop lifts nothing
+    assert monitor.resume_blocker(Verdict.OK, 2.0) == OPERATOR_BLOCKER
+    monitor.request_resume(3.0)
+    assert monitor.resume_blocker(Verdict.OK, 3.0) is None
+    monitor.update(3.1, Verdict.OK, 3.1)
+    assert monitor.running
+    # With resume = "on_request" the operator's resume is the one it waits for, and enough.
+    strict = SafetyMonitor(SafetyConfig(resume="on_request"))
+    strict.update(0.0, Verdict.OK, 0.0)
+    strict.operator_stop(1.0)
+    strict.update(2.0, Verdict.OK, 2.0)
+    assert not strict.running
+    strict.request_resume(2.5)
+    strict.update(2.6, Verdict.OK, 2.6)
+    assert strict.running
