@@ -112,7 +112,10 @@ def export_ros2(
                 continue
             if writer is None:
                 result.robot = robot
-                result.namespace = namespace or namespace_of(robot, Ros2Config())
+                try:
+                    result.namespace = namespace or namespace_of(robot, Ros2Config())
+                except ValueError as error:  # a robot name that makes no ROS name
+                    raise RecordingError(f"{error}; give one with --namespace") from None
                 writer = Writer(tmp, version=BAG_VERSION[distro], storage_plugin=StoragePlugin.MCAP)
                 writer.open()
             if isinstance(decoded, Health):
