@@ -29,7 +29,7 @@ from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import NS, Emits, Input, Node, StreamKind
 from shared.ros2 import wire
 from shared.ros2.convert import TOPICS, Converter
-from shared.ros2.types import RosTypes, ros_types
+from shared.ros2.types import TRIGGER, RosTypes, ros_types
 
 if TYPE_CHECKING:
     from services.graph import GraphConfig
@@ -159,6 +159,35 @@ class Ros2Node(Node):
             details.update({f"refused/{k}": v for k, v in counts.refused.items()})
             details["diagnostics"] = counts.diagnostics
         return details
+
+
+def access_keys(graph: GraphConfig) -> dict[str, list[str]]:
+    """The key expressions the ros2 service uses, by what it does with them, for a router's access
+    control: ``put`` (its topics), ``liveliness`` (its tokens), ``queryable`` (the stop and resume
+    services, which an operator's ROS 2 machine queries) and ``query`` (what it asks the graph:
+    the controller's stop and resume, every service's health)."""
+    from services.tools.operator import LATCH_HOLDER, OPERATOR_REQUESTS
+    from shared.bus import request_key, robot_pattern
+
+    config = graph.ros2
+    types = ros_types(config.distro)
+    namespace = namespace_of(graph.robot, config)
+    d = config.domain_id
+    topics = topic_table(types, namespace)
+    service_hash = types.type_hash(TRIGGER)
+    return {
+        "put": [wire.data_key(d, t.name, t.ros_type, t.type_hash) for t in topics.values()],
+        "liveliness": [f"{wire.ADMIN_SPACE}/{d}/**"],
+        "queryable": (
+            [wire.data_key(d, wire.resolve(n, namespace), TRIGGER, service_hash) for n in OPERATOR_REQUESTS]
+            if config.services
+            else []
+        ),
+        "query": [
+            *(request_key(graph.robot, LATCH_HOLDER, n) for n in OPERATOR_REQUESTS),
+            robot_pattern(graph.robot, "*/health"),
+        ],
+    }
 
 
 def build(graph: GraphConfig) -> Ros2Node:

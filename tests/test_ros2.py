@@ -14,7 +14,7 @@ import zenoh
 from zenoh.ext import Int64, z_serialize
 
 from services.graph import FEATURE_GRAPH, GraphConfig, build_node, load_graph
-from services.ros2 import Ros2Config, build, namespace_of, topic_table
+from services.ros2 import Ros2Config, access_keys, build, namespace_of, topic_table
 from shared.bus import subscribe_robot
 from shared.messages import (
     AppliedReason,
@@ -215,6 +215,7 @@ def test_what_a_plain_zenoh_subscriber_receives_decodes_to_the_pipelines_message
     namespace = namespace_of(robot, graph.ros2)
     table = topic_table(types, namespace)
     keys = {t: wire.data_key(0, topic.name, topic.ros_type, topic.type_hash) for t, topic in table.items()}
+    assert sorted(access_keys(graph)["put"]) == sorted(keys.values())
     received = Received(tool, "0/**")
     node.start(time.time_ns())
     try:
@@ -387,6 +388,8 @@ def test_a_plain_zenoh_client_calling_stop_stops_the_arm(
         assert wait_until(lambda: any(s.mode is SafetyMode.RUNNING for s in statuses), 60.0), "never running"
         keys = ros2_node.link.service_keys
         assert set(keys) == {"stop", "resume"}
+        assert sorted(access_keys(graph)["queryable"]) == sorted(keys.values())
+        assert f"vbt/{robot}/controller/stop" in access_keys(graph)["query"]
         tokens = [
             str(r.ok.key_expr) for r in tool.liveliness().get(f"{wire.ADMIN_SPACE}/**", timeout=2.0) if r.ok
         ]
