@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "services.tools.run",
     "services.tools.tune",
     "services.tools.experiments",
+    "services.tools.contours_cli",
     "services.tools.perception_cli",
     "services.tools.recording_cli",
     "services.tools.replay",

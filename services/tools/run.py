@@ -8,21 +8,20 @@ allows, until the referee says the run is over. The referee's report is the tria
 With ``jobs`` > 1 the trials run in that many worker processes (each builds its own graph; a
 trial is seeded by its number, so it comes out the same in any process): the results come back
 in trial order and each trial's recording gets the file name it would have had in a serial run,
-so a parallel run's summary and recordings are the serial run's.
+so a parallel run's summary and recordings are the serial run's. With ``cluster`` they run on a
+Dask distributed cluster instead (services/tools/cluster.py), with the same results.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import os
 import shutil
-import signal
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +30,7 @@ from tqdm import tqdm
 
 from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, GraphConfig, build_nodes, load_graph
 from services.referee import RefereeNode
+from services.tools.cluster import ClusterError, add_cluster_argument, trial_executor
 from shared.controllers import CONTROLLERS
 from shared.pipeline.sim_executor import SimExecutor
 from shared.sim.scenarios import list_scenarios, load_scenario
@@ -175,10 +175,12 @@ def run_trials(
     out_dir: str | None = None,
     record: bool = False,
     jobs: int = 1,
+    cluster: str | None = None,
 ) -> list[TrialResult]:
     """Trials 1..N of a scenario (N: ``trials`` or the scenario's) with one controller; with
     ``record``, each trial's recording in ``out_dir``; with ``jobs`` > 1, in that many worker
-    processes (the same results, in trial order; see the module docstring)."""
+    processes, or with ``cluster`` on that Dask cluster (the same results, in trial order; see the
+    module docstring)."""
     scenario = load_scenario(scenario_arg)
     n_trials = trials if trials is not None else scenario.trials
     if n_trials < 1:
@@ -203,8 +205,8 @@ def run_trials(
         )
         for trial in range(1, n_trials + 1)
     ]
-    if min(jobs, n_trials) > 1:
-        return _run_parallel(graphs, min(jobs, n_trials), f"{scenario.name} {controller}", progress)
+    if cluster is not None or min(jobs, n_trials) > 1:
+        return _run_parallel(graphs, min(jobs, n_trials), f"{scenario.name} {controller}", progress, cluster)
     results = []
     for trial, g in enumerate(graphs, start=1):
         bar = tqdm(
@@ -229,11 +231,6 @@ def run_trials(
 
 
 # --- trials in worker processes ----------------------------------------------------------------
-
-
-def _worker_init() -> None:
-    # Ctrl-C reaches the whole process group: the parent alone handles it (it stops the workers).
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _staging_dir(graph: GraphConfig, index: int) -> Path:
@@ -291,23 +288,17 @@ def _place_recording(files: list[str], out_dir: Path) -> None:
         shutil.rmtree(Path(files[0]).parent, ignore_errors=True)
 
 
-def _pool_context() -> multiprocessing.context.BaseContext:
-    """forkserver where there is one (the server imports the simulator once, each worker is a cheap
-    fork of it and never of this process's threads), else spawn."""
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload([__name__])
-        return ctx
-    return multiprocessing.get_context("spawn")
-
-
-def _run_parallel(graphs: list[GraphConfig], jobs: int, desc: str, progress: bool) -> list[TrialResult]:
-    """The trials of ``graphs`` in ``jobs`` worker processes, results in trial order."""
+def _run_parallel(
+    graphs: list[GraphConfig], jobs: int, desc: str, progress: bool, cluster: str | None = None
+) -> list[TrialResult]:
+    """The trials of ``graphs`` in ``jobs`` worker processes (or on the Dask cluster at
+    ``cluster``), results in trial order."""
     n = len(graphs)
     results: list[TrialResult | None] = [None] * n
     staged: dict[int, list[str]] = {}
     placed = 0
-    bar = tqdm(total=n, desc=f"{desc}, {n} trials in {jobs} processes", disable=not progress, unit="trial")
+    where = f"{jobs} processes" if cluster is None else f"the cluster at {cluster}"
+    bar = tqdm(total=n, desc=f"{desc}, {n} trials in {where}", disable=not progress, unit="trial")
 
     def place_ready() -> None:
         nonlocal placed
@@ -318,27 +309,19 @@ def _run_parallel(graphs: list[GraphConfig], jobs: int, desc: str, progress: boo
 
     # An executor, not a multiprocessing.Pool: a worker that dies (killed, or a script without
     # the `if __name__ == "__main__":` guard that spawn and forkserver need) breaks it with an
-    # error, where a Pool would start new workers for ever.
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_pool_context(), initializer=_worker_init)
+    # error, where a Pool would start new workers for ever. A failed trial or Ctrl-C stops the
+    # other workers at once (trial_executor).
     try:
-        futures = [pool.submit(_trial_job, (i, g.model_dump(mode="json"))) for i, g in enumerate(graphs)]
-        for future in as_completed(futures):
-            index, result, files = future.result()
-            results[index] = result
-            staged[index] = files
-            place_ready()
-            bar.set_postfix_str(f"trial {index + 1}: {result.end_reason}")
-            bar.update(1)
-    except BaseException:
-        # A failed trial or Ctrl-C: the other workers stop now (the executor has no terminate
-        # before Python 3.14; its processes are a documented-stable private attribute).
-        processes = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for process in processes:
-            process.terminate()
-        raise
+        with trial_executor(jobs, cluster, preload=(__name__,)) as pool:
+            futures = [pool.submit(_trial_job, (i, g.model_dump(mode="json"))) for i, g in enumerate(graphs)]
+            for future in as_completed(futures):
+                index, result, files = future.result()
+                results[index] = result
+                staged[index] = files
+                place_ready()
+                bar.set_postfix_str(f"trial {index + 1}: {result.end_reason}")
+                bar.update(1)
     finally:
-        pool.shutdown(wait=True)
         bar.close()
         # Whatever finished goes where a serial run would have put it (after a failure, the
         # trials before it); a staging folder left by a stopped trial goes.
@@ -415,9 +398,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             out_dir=str(recording),
             record=True,
             jobs=jobs,
+            cluster=args.cluster,
         )
         wall_s = time.perf_counter() - start
-    except (ValueError, FileNotFoundError) as error:
+    except (ValueError, FileNotFoundError, ClusterError) as error:
         where = "".join(f" ({note})" for note in getattr(error, "__notes__", ()))
         print(f"vbt run: {error}{where}", file=sys.stderr)
         return 2
@@ -436,7 +420,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     simulated = sum(r.metrics.duration_s for r in results)
     print(
         f"  {simulated:.1f} s simulated in {wall_s:.1f} s ({simulated / max(wall_s, 1e-9):.1f}x real time, "
-        f"{jobs} process{'es' if jobs > 1 else ''})"
+        + (f"the cluster at {args.cluster})" if args.cluster else f"{jobs} process{'es' * (jobs > 1)})")
     )
     for t in summary["trials"]:
         rmse = ", ".join(f"{k} {v:.3g}" for k, v in t["rmse"].items())
@@ -473,4 +457,5 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     run.add_argument("--config", default=None, help="a graph file instead of the level's (config/*.toml)")
     run.add_argument("--out", default=None, help="output folder (default runs/SCENARIO-CONTROLLER)")
+    add_cluster_argument(run)
     run.set_defaults(func=cmd_run)

@@ -25,7 +25,7 @@ from shared.kinematics import (
     damped_least_squares,
     scale_to_velocity_limits,
 )
-from shared.sim.arm_step import ArmStep
+from shared.sim.arm_step import ArmStep, joint_centering
 
 
 @dataclass(frozen=True)
@@ -50,17 +50,30 @@ class Push:
 
 @dataclass(frozen=True)
 class ArmSimConfig:
-    """Internal integration rate [Hz] (>= 250), DLS damping (SI units) and scheduled pushes."""
+    """Internal integration rate [Hz] (>= 250), DLS damping (SI units), scheduled pushes, and the
+    gain [1/s] that keeps the joints with position limits near the middle of their range in the
+    Jacobian's null space (0: none).
+
+    The Gen3 has seven joints for a six-axis twist: the minimum-norm solution alone lets the
+    redundant motion drift, and on a closed contour (a full turn of the sensor) it drove joint 6 to
+    its limit, where the arm no longer realises the twist. The centering motion
+    ``q_dot_0 = -gain (q - middle) / half-range`` on the limited joints, projected onto the null
+    space, does not move the sensor (to within the damping's leak); it acts only while a twist is
+    commanded, so that a stopped arm holds still.
+    """
 
     rate_hz: float = 500.0
     damping: float = 1e-3
     pushes: tuple[Push, ...] = ()
+    centering_gain: float = 1.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz >= 250.0):
             raise ValueError(f"rate_hz must be finite and >= 250, got {self.rate_hz}")
         if not (math.isfinite(self.damping) and self.damping >= 0.0):
             raise ValueError(f"damping must be finite and >= 0, got {self.damping}")
+        if not (math.isfinite(self.centering_gain) and self.centering_gain >= 0.0):
+            raise ValueError(f"centering_gain must be finite and >= 0, got {self.centering_gain}")
         if not all(isinstance(p, Push) for p in self.pushes):
             raise ValueError(f"pushes must be Push instances, got {self.pushes!r}")
 
@@ -94,7 +107,8 @@ class SimulatedArm:
         self._push_windows = [(p.start_s, p.end_s, np.asarray(p.velocity, float)) for p in config.pushes]
         # Window edges, so that internal steps never straddle the start or end of a push.
         self._edges = sorted({e for p in config.pushes for e in (p.start_s, p.end_s)})
-        self._compiled = ArmStep.build(params, config.damping) if compiled else None
+        self._centering = joint_centering(params.lower, params.upper, config.centering_gain)
+        self._compiled = ArmStep.build(params, config.damping, config.centering_gain) if compiled else None
 
     @property
     def compiled(self) -> bool:
@@ -104,7 +118,8 @@ class SimulatedArm:
 
     @compiled.setter
     def compiled(self, on: bool) -> None:
-        self._compiled = ArmStep.build(self.kinematics.params, self.config.damping) if on else None
+        params, config = self.kinematics.params, self.config
+        self._compiled = ArmStep.build(params, config.damping, config.centering_gain) if on else None
 
     # --- state ----------------------------------------------------------------------------------
 
@@ -168,6 +183,12 @@ class SimulatedArm:
             twist = twist.copy()
             twist[:3] += T[:3, :3].T @ push
         q_dot = damped_least_squares(J_C, twist, self.config.damping)
+        # Centering only while a twist is commanded: a stopped arm holds still.
+        if self._centering is not None and self._twist.any():
+            middle, inverse_half_range, gain = self._centering
+            q_dot_0 = -gain * (q - middle) * inverse_half_range
+            # The null-space projection of q_dot_0 with the same damped inverse: I - J^+ J.
+            q_dot = q_dot + q_dot_0 - damped_least_squares(J_C, J_C @ q_dot_0, self.config.damping)
         return scale_to_velocity_limits(q_dot, self._q_dot_max)
 
     def step(self, t_until: float) -> None:

@@ -45,12 +45,25 @@ def _cholesky_solve(A: ca.SX, b: ca.SX) -> ca.SX:
     return ca.vertcat(*x)
 
 
+def joint_centering(
+    lower: np.ndarray, upper: np.ndarray, gain: float
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(middle, 1 / half-range, gain) of the joints' centering motion (0 for a joint without
+    limits), or None where there is none to do (gain 0, or no joint has limits)."""
+    limited = np.isfinite(lower) & np.isfinite(upper)
+    if gain == 0.0 or not limited.any():
+        return None
+    middle = np.where(limited, 0.5 * (np.where(limited, lower, 0.0) + np.where(limited, upper, 0.0)), 0.0)
+    half = np.where(limited, 0.5 * (np.where(limited, upper, 1.0) - np.where(limited, lower, -1.0)), 1.0)
+    return middle, np.where(limited, 1.0 / half, 0.0), float(gain)
+
+
 def _clip(x: ca.SX, lower: ca.SX, upper: ca.SX) -> ca.SX:
     return ca.fmin(ca.fmax(x, lower), upper)
 
 
 def midpoint_step(params: Gen3Parameters) -> ca.Function:
-    """``arm_step(q, twist, push, h, damping, lower, upper, T_FC) -> (q_new, q_dot)``.
+    """``arm_step(q, twist, push, h, damping, lower, upper, T_FC, centering) -> (q_new, q_dot)``.
 
     The DH chain and the velocity limits are the function's constants, the rest its inputs (so
     that one library serves every sensor mounting ``T_FC``, flange to sensor, 4 x 4).
@@ -59,6 +72,8 @@ def midpoint_step(params: Gen3Parameters) -> ca.Function:
     linear velocity of C's origin, rotated into C at each evaluation), each joint velocity from
     damped least squares on J_C scaled uniformly to the velocity limits, the midpoint and the end
     clamped to [lower, upper], the velocity of a joint that ends beyond a limit zeroed.
+    ``centering`` (middle, 1 / half-range and the gain, 7 + 7 + 1: arm_sim.joint_centering's; zeros
+    for none) adds the joints' centering motion projected onto the null space, as the numpy path.
     """
     q = ca.SX.sym("q", N_JOINTS)
     twist = ca.SX.sym("twist", 6)
@@ -68,6 +83,8 @@ def midpoint_step(params: Gen3Parameters) -> ca.Function:
     lower = ca.SX.sym("lower", N_JOINTS)
     upper = ca.SX.sym("upper", N_JOINTS)
     T_FC = ca.SX.sym("T_FC", 4, 4)
+    centering = ca.SX.sym("centering", 2 * N_JOINTS + 1)
+    middle, inverse_half, gain = centering[:N_JOINTS], centering[N_JOINTS : 2 * N_JOINTS], centering[-1]
     q_dot_max = ca.DM(np.asarray(params.joint_velocity_limits, dtype=float))
 
     def joint_velocity(q_: ca.SX) -> ca.SX:
@@ -75,7 +92,11 @@ def midpoint_step(params: Gen3Parameters) -> ca.Function:
         R = T[:3, :3]
         v = ca.vertcat(twist[:3] + ca.mtimes(R.T, push), twist[3:])
         A = ca.mtimes(J, J.T) + damping * damping * ca.SX.eye(6)
-        q_dot = ca.mtimes(J.T, _cholesky_solve(A, v))
+        # Only while a twist is commanded: a stopped arm holds still.
+        moving = ca.if_else(ca.dot(twist, twist) > 0.0, 1.0, 0.0)
+        q_dot_0 = -gain * moving * (q_ - middle) * inverse_half
+        # One factorisation for both solves: the task's and the centering's null-space projection.
+        q_dot = ca.mtimes(J.T, _cholesky_solve(A, v - ca.mtimes(J, q_dot_0))) + q_dot_0
         ratio = ca.mmax(ca.fabs(q_dot) / q_dot_max)
         return ca.if_else(ratio > 1.0, q_dot / ratio, q_dot)
 
@@ -85,9 +106,9 @@ def midpoint_step(params: Gen3Parameters) -> ca.Function:
     at_limit = ca.logic_or(q_new < lower, q_new > upper)
     return ca.Function(
         "arm_step",
-        [q, twist, push, h, damping, lower, upper, T_FC],
+        [q, twist, push, h, damping, lower, upper, T_FC, centering],
         [_clip(q_new, lower, upper), ca.if_else(at_limit, 0.0, q_dot)],
-        ["q", "twist", "push", "h", "damping", "lower", "upper", "T_FC"],
+        ["q", "twist", "push", "h", "damping", "lower", "upper", "T_FC", "centering"],
         ["q_new", "q_dot"],
     )
 
@@ -104,7 +125,7 @@ def _library(dh_table: tuple, base_to_frame0: tuple, q_dot_max: tuple) -> ctypes
 
 
 # The inputs' slices in one float64 buffer, in the function's argument order.
-_Q, _TWIST, _PUSH, _H, _DAMPING, _LOWER, _UPPER, _T_FC = (
+_Q, _TWIST, _PUSH, _H, _DAMPING, _LOWER, _UPPER, _T_FC, _CENTERING = (
     slice(0, 7),
     slice(7, 13),
     slice(13, 16),
@@ -113,6 +134,7 @@ _Q, _TWIST, _PUSH, _H, _DAMPING, _LOWER, _UPPER, _T_FC = (
     slice(18, 25),
     slice(25, 32),
     slice(32, 48),
+    slice(48, 63),
 )
 
 
@@ -124,12 +146,14 @@ class ArmStep:
     damping 0): the caller then integrates with numpy.
     """
 
-    def __init__(self, lib: ctypes.CDLL, params: Gen3Parameters, damping: float) -> None:
+    def __init__(
+        self, lib: ctypes.CDLL, params: Gen3Parameters, damping: float, centering_gain: float = 0.0
+    ) -> None:
         sizes = [ctypes.c_longlong() for _ in range(4)]
         lib.arm_step_work(*(ctypes.byref(s) for s in sizes))
         n_arg, n_res, n_iw, n_w = (max(int(s.value), 1) for s in sizes)
         self._lib = lib
-        self._in = np.zeros(48)
+        self._in = np.zeros(63)
         self._out = np.zeros(2 * N_JOINTS)
         self._iw = np.zeros(n_iw, dtype=np.int64)
         self._w = np.zeros(n_w)
@@ -137,11 +161,15 @@ class ArmStep:
         self._in[_LOWER] = params.lower
         self._in[_UPPER] = params.upper
         self._in[_T_FC] = np.asarray(params.flange_to_sensor, dtype=float).ravel(order="F")  # CasADi's order
+        centering = joint_centering(params.lower, params.upper, centering_gain)
+        if centering is not None:  # zeros: no centering
+            middle, inverse_half, gain = centering
+            self._in[_CENTERING] = np.concatenate([middle, inverse_half, [gain]])
         base_in = self._in.ctypes.data
         base_out = self._out.ctypes.data
         double = ctypes.POINTER(ctypes.c_double)
         args = (double * n_arg)()
-        for i, part in enumerate((_Q, _TWIST, _PUSH, _H, _DAMPING, _LOWER, _UPPER, _T_FC)):
+        for i, part in enumerate((_Q, _TWIST, _PUSH, _H, _DAMPING, _LOWER, _UPPER, _T_FC, _CENTERING)):
             args[i] = ctypes.cast(base_in + 8 * part.start, double)
         res = (double * n_res)()
         res[0] = ctypes.cast(base_out, double)
@@ -156,11 +184,11 @@ class ArmStep:
         self._keep = (args, res)  # the pointer arrays live as long as the step
 
     @classmethod
-    def build(cls, params: Gen3Parameters, damping: float) -> ArmStep | None:
+    def build(cls, params: Gen3Parameters, damping: float, centering_gain: float = 0.0) -> ArmStep | None:
         if not (math.isfinite(damping) and damping > 0.0):
             return None  # the pseudo-inverse (damping 0) is numpy's lstsq
         lib = _library(params.dh_table, params.base_to_frame0, params.joint_velocity_limits)
-        return None if lib is None else cls(lib, params, damping)
+        return None if lib is None else cls(lib, params, damping, centering_gain)
 
     def __call__(
         self, q: np.ndarray, twist: np.ndarray, push: np.ndarray | None, h: float
