@@ -35,6 +35,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from services.tools.cluster import ClusterError, add_cluster_argument  # noqa: E402
 from services.tools.experiments import CONTROLLERS, RunSpec, _meets_paper, run_all  # noqa: E402
 
 SPEEDS = {  # v_max grids [m/s]
@@ -111,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--trials", type=int, default=None, help="trials per run (default: the scenario's)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    add_cluster_argument(parser)
     parser.add_argument("--out", type=Path, default=None, help="keep each run's summary and figures here")
     parser.add_argument(
         "--corner-angles",
@@ -146,7 +148,11 @@ def main(argv: list[str] | None = None) -> int:
                 for a in args.corner_angles
                 for controller in args.controllers
             ]
-        summaries = run_all(specs, out, args.workers)
+        try:
+            summaries = run_all(specs, out, args.workers, cluster=args.cluster)
+        except ClusterError as error:
+            print(f"speed_sweep.py: {error}", file=sys.stderr)
+            return 2
     for s in summaries:
         trials = s["trials"]
         done = sum(t["completed"] for t in trials)

@@ -12,12 +12,12 @@ import json
 import os
 import sys
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from services.tools.cluster import ClusterError, add_cluster_argument, trial_executor
 from shared.sim.tuning import PAPER_RMSE
 
 EVALUATION_SEED = 0
@@ -59,10 +59,16 @@ def _run(spec: RunSpec, out: Path, measurement_model: str | None = None) -> dict
 
 
 def run_all(
-    specs: list[RunSpec], out: Path, workers: int | None = None, measurement_model: str | None = None
+    specs: list[RunSpec],
+    out: Path,
+    workers: int | None = None,
+    measurement_model: str | None = None,
+    cluster: str | None = None,
 ) -> list[dict]:
+    """Every spec's run, in order: in ``workers`` local processes, or on the Dask cluster at
+    ``cluster`` (services/tools/cluster.py; the figures land under ``out`` on the workers' disk)."""
     workers = workers or min(len(specs), os.cpu_count() or 1)
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with trial_executor(workers, cluster) as pool:
         return list(pool.map(_run, specs, [out] * len(specs), [measurement_model] * len(specs)))
 
 
@@ -218,6 +224,7 @@ def run_experiments(
     workers: int | None = None,
     tables_only: bool = False,
     measurement_model: str | None = None,
+    cluster: str | None = None,
 ) -> Path:
     """Run the named experiments (or, with tables_only, re-read their saved runs) and write the
     tables; results.md then gathers every experiment's table found in out."""
@@ -230,7 +237,7 @@ def run_experiments(
                 raise FileNotFoundError(f"{saved}: no saved runs of {name}; run it first")
             summaries = json.loads(saved.read_text())["runs"]
         else:
-            summaries = run_all(list(experiment.runs), out, workers, measurement_model)
+            summaries = run_all(list(experiment.runs), out, workers, measurement_model, cluster)
         data, table = experiment.table(summaries)
         saved.write_text(json.dumps(data, indent=2))
         (out / f"{name}.md").write_text(table + "\n")
@@ -253,9 +260,9 @@ def cmd_experiments(args: argparse.Namespace) -> int:
         return 2
     try:
         results = run_experiments(
-            names, Path(args.out), args.workers, args.tables_only, args.measurement_model
+            names, Path(args.out), args.workers, args.tables_only, args.measurement_model, args.cluster
         )
-    except FileNotFoundError as error:
+    except (FileNotFoundError, ClusterError) as error:
         print(f"vbt experiments: {error}", file=sys.stderr)
         return 2
     print(f"tables in {results}")
@@ -269,6 +276,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     experiments.add_argument("--only", nargs="+", default=None, help="experiments to run (default: all)")
     experiments.add_argument("--out", default="runs/experiments")
     experiments.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    add_cluster_argument(experiments)
     experiments.add_argument(
         "--tables-only", action="store_true", help="rewrite the tables from the runs saved in --out"
     )

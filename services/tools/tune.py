@@ -16,12 +16,12 @@ import os
 import shutil
 import sys
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from services.tools.cluster import ClusterError, add_cluster_argument, trial_executor
 from shared.controllers import CONTROLLERS
 from shared.controllers import gains as gains_files
 from shared.controllers.gains import load_tuned_overrides  # the one reader of gains files
@@ -105,11 +105,13 @@ def tune(
     out_dir: Path | str = DEFAULT_OUT,
     trials: TuningTrials = TUNING_TRIALS,
     progress: bool = True,
+    cluster: str | None = None,
 ) -> dict:
     """Search a controller's gains; write the best to ``out_dir/CONTROLLER.toml``; the report.
 
     ``trials`` defaults to the comparison protocol's tuning trials (``shared.sim.tuning``); the
-    report's ``path`` is the file written.
+    report's ``path`` is the file written. ``cluster``: a Dask scheduler's address to run the
+    candidates on (services/tools/cluster.py) instead of ``workers`` local processes.
     """
     if controller not in TUNING_SPACES:
         raise ValueError(f"no tuning space for {controller!r}; valid: {', '.join(sorted(TUNING_SPACES))}")
@@ -129,9 +131,9 @@ def tune(
     def evaluate(gains: np.ndarray, stage: str) -> list[tuple[float, list[dict]]]:
         jobs = [(controller, space.to_overrides(g), trials) for g in gains]
         bar = {"total": len(jobs), "desc": f"tune {controller} {stage}", "disable": not progress}
-        if workers == 1 or len(jobs) == 1:  # no pool to start for one job or one worker
+        if cluster is None and (workers == 1 or len(jobs) == 1):  # no pool for one job or one worker
             return list(tqdm(map(_candidate_cost, jobs), **bar))
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+        with trial_executor(min(workers, len(jobs)), cluster) as pool:
             return list(tqdm(pool.map(_candidate_cost, jobs), **bar))
 
     gains = candidates(space, samples - n_refine, seed)
@@ -206,6 +208,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     )
     cmd.add_argument("--seed", type=int, default=0)
     cmd.add_argument("--workers", type=_positive_int, default=None, help="processes (default: one per core)")
+    add_cluster_argument(cmd)
     cmd.add_argument(
         "--out",
         default=str(DEFAULT_OUT),
@@ -237,11 +240,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
     written = []
     for name in names:
         try:
-            report = tune(name, args.samples, args.seed, args.workers, out_dir=out)
+            report = tune(name, args.samples, args.seed, args.workers, out_dir=out, cluster=args.cluster)
             path = Path(report["path"])
             if args.install and path.resolve() != shipped_gains_path(name).resolve():
                 shutil.copyfile(path, shipped_gains_path(name))
-        except (ValueError, OSError) as error:
+        except (ValueError, OSError, ClusterError) as error:
             print(f"vbt tune: {error}", file=sys.stderr)
             return 2
         written.append(path)

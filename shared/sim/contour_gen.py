@@ -282,15 +282,10 @@ def _one(name: str, kind: str, rng: np.random.Generator, spec: ContourSpec) -> G
         if kind == "polygon":
             made = _polygon(rng, spec)
             if made is not None:
-                P, turns = made
-                return GeneratedContour(
-                    name,
-                    kind,
-                    _start_at(P, at_corner, rng),
-                    True,
-                    "corner" if at_corner else "mid-edge",
-                    turns,
-                )
+                P = _start_at(made[0], at_corner, rng)
+                start = "corner" if at_corner else "mid-edge"
+                turns = tuple(float(t) for t in corner_turns(P, True))  # in the order the run meets them
+                return GeneratedContour(name, kind, P, True, start, turns)
         elif kind == "polyline":
             made = _polyline(rng, spec, at_corner)
             if made is not None:
