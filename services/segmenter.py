@@ -91,6 +91,11 @@ class SegmenterNode(Node):
     }
     outputs: ClassVar[Mapping[str, Output]] = {"measurement": Output(ContourMeasurement)}
 
+    def input_max_bytes(self, port: str) -> int:
+        # A frame of the sensor's declared size (RGB and depth), and its header: nothing larger.
+        k = self.model.intrinsics
+        return int(k.width) * int(k.height) * (3 + 4) + 4096
+
     def __init__(
         self,
         config: SegmenterConfig,

@@ -131,6 +131,21 @@ def alive_pattern(robot: str) -> str:
     return f"{robot_prefix(robot)}/{ALIVE}/*"
 
 
+def session_key(robot: str, service: str, zid: str, epoch: int) -> str:
+    """``vbt/<robot>/alive/<service>/<zid>/<epoch>``: the liveliness token naming the session of a
+    ready service (its Zenoh id, hex) and the epoch of its start; what the headers of its messages
+    say (``Header.sender``, ``Header.epoch``), so that a subscriber knows whom to trust."""
+    check_name(zid, "session id")
+    if not isinstance(epoch, int) or epoch < 0:
+        raise ValueError(f"an epoch is a non-negative integer, got {epoch!r}")
+    return f"{alive_key(robot, service)}/{zid}/{epoch}"
+
+
+def session_pattern(robot: str) -> str:
+    """Every session token of a robot."""
+    return f"{robot_prefix(robot)}/{ALIVE}/*/*/*"
+
+
 def health_key(robot: str, service: str) -> str:
     """``vbt/<robot>/<service>/health``."""
     return f"{robot_prefix(robot)}/{check_service_name(service)}/{HEALTH}"
@@ -456,6 +471,9 @@ class Publisher(Generic[M]):
         self.seq = 0
         self.published = 0
         self.rate = RateMeter()
+        # Who publishes (Header.sender, Header.epoch): set by the executor; "" leaves the header's.
+        self.sender = ""
+        self.epoch = 0
         self._publisher = session.declare_publisher(key, priority=priority, congestion_control=congestion)
 
     @property
@@ -478,6 +496,8 @@ class Publisher(Generic[M]):
             raise TypeError(f"{self.key} carries {self.message.__name__}, not {type(message).__name__}")
         # As the simulated executor does: the publisher numbers the stream, in the message itself.
         message.header.seq = self.seq
+        if self.sender:
+            message.header.sender, message.header.epoch = self.sender, self.epoch
         payload = encode(message)
         self._publisher.put(payload)
         self.seq += 1
@@ -573,10 +593,14 @@ class RawSubscriber:
         maxlen: int = 1024,
         condition: threading.Condition | None = None,
         notify_at: int = 1,
+        max_bytes: int | None = None,
     ) -> None:
         self.key_expr = key_expr
         self.queue = SampleQueue(maxlen, condition, notify_at=notify_at)
         self.callback = callback
+        # A payload over this many bytes is counted and dropped before it is copied or decoded.
+        self.max_bytes = max_bytes
+        self.oversize = 0
         self.callback_errors = 0
         self.last_error: str | None = None
         self._log = OnceLog()
@@ -587,6 +611,9 @@ class RawSubscriber:
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 return  # publishers here never delete
+            if self.max_bytes is not None and len(sample.payload) > self.max_bytes:
+                self.oversize += 1
+                return
             item = RawSample(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
             if self.callback is None:
                 self.queue.push(item)
@@ -621,12 +648,15 @@ class Subscriber(Generic[M]):
         *,
         maxlen: int = 16,
         condition: threading.Condition | None = None,
+        max_bytes: int | None = None,
     ) -> None:
         self.key = key
         self.message = message
         self.rejected = 0
         self.last_rejection: str | None = None
-        self._raw = RawSubscriber(session, key, maxlen=maxlen, condition=condition)
+        self._raw = RawSubscriber(
+            session, key, maxlen=maxlen, condition=condition, max_bytes=max_bytes or message.max_bytes
+        )
         self.queue = self._raw.queue
 
     @property
@@ -640,6 +670,11 @@ class Subscriber(Generic[M]):
     @property
     def callback_errors(self) -> int:
         return self._raw.callback_errors
+
+    @property
+    def oversize(self) -> int:
+        """Payloads over the size cap, dropped unread."""
+        return self._raw.oversize
 
     def decode(self, payload: bytes) -> M:
         """The message in ``payload``; MessageError (counted as a rejection) if it is not one."""
@@ -724,6 +759,51 @@ class AliveWatcher:
         wanted = set(services)
         with self.condition:
             return self.condition.wait_for(lambda: wanted <= self._alive, timeout_s)
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._subscriber.undeclare()
+
+
+class SessionWatcher:
+    """The sessions of a robot's ready services, from their session tokens (:func:`session_key`):
+    service -> {zid: epoch}, kept current from Zenoh's threads; ``condition`` is notified at each
+    change. A malformed token is ignored (counted)."""
+
+    def __init__(
+        self, session: zenoh.Session, robot: str, condition: threading.Condition | None = None
+    ) -> None:
+        self.condition = condition if condition is not None else threading.Condition()
+        self.changes = 0
+        self.malformed = 0
+        self._sessions: dict[str, dict[str, int]] = {}
+        self._subscriber = session.liveliness().declare_subscriber(
+            session_pattern(robot), self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            service, zid, epoch_text = str(sample.key_expr).rsplit("/", 3)[-3:]
+            if not epoch_text.isdigit() or len(epoch_text) > 19:
+                with self.condition:
+                    self.malformed += 1
+                return
+            with self.condition:
+                live = self._sessions.setdefault(service, {})
+                if sample.kind == zenoh.SampleKind.PUT:
+                    live[zid] = int(epoch_text)
+                else:
+                    live.pop(zid, None)
+                self.changes += 1
+                self.condition.notify_all()
+        except BaseException:  # on a Zenoh thread: nothing may escape
+            with contextlib.suppress(BaseException):
+                self.malformed += 1
+
+    def sessions(self, service: str) -> dict[str, int]:
+        """The live sessions of ``service``: zid -> epoch (one, normally)."""
+        with self.condition:
+            return dict(self._sessions.get(service, {}))
 
     def close(self) -> None:
         with contextlib.suppress(zenoh.ZError):

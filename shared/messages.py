@@ -151,6 +151,12 @@ class Header(BaseModel):
     stamp_ns: int = Field(ge=0, le=MAX_STAMP_NS)  # capture time [ns] (wall clock, or simulated)
     seq: int = Field(0, ge=0, le=MAX_STAMP_NS)  # per stream, set by the publisher
     frame_id: str = Field("", max_length=64)
+    # Who published it: the publisher's session (its Zenoh id, hex) and the epoch of that
+    # service's start (wall clock [ns]), both set by the executor, never by a node; a subscriber
+    # checks them against the session it trusts for the stream (docs/safety.md). Empty and 0
+    # for a message that never crossed a process.
+    sender: str = Field("", max_length=64)
+    epoch: int = Field(0, ge=0, le=MAX_STAMP_NS)
 
 
 class Message(BaseModel):
@@ -158,6 +164,8 @@ class Message(BaseModel):
 
     model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
     stream_doc: ClassVar[str] = ""
+    # The largest payload a subscriber takes [bytes], checked before it is copied or decoded.
+    max_bytes: ClassVar[int] = 16_384
 
     header: Header
 
@@ -165,6 +173,9 @@ class Message(BaseModel):
 class TactileFrame(Message):
     """One tactile image at its capture stamp: RGB, and the gel's depth map [m] where the sensor
     gives one (a simulated sensor does; a real Mini's depth comes from the RGB)."""
+
+    # Without a declared size (a segmenter knows its sensor's): a 1280 x 960 frame with depth.
+    max_bytes: ClassVar[int] = 1280 * 960 * (3 + 4) + 4096
 
     rgb: Array("uint8", None, None, 3)
     depth_m: Array("float32", None, None) | None = None
@@ -395,6 +406,8 @@ class RefereeStatus(Message):
 class TrialReport(Message):
     """Simulation only: the referee's metrics of the finished run (the fields of summary.json)."""
 
+    max_bytes: ClassVar[int] = 65_536
+
     end_reason: str = Field(max_length=64)
     metrics: dict[str, Any]
 
@@ -413,6 +426,8 @@ class LogLine(Message):
     """A line a service logged (``shared.bus.log``): it goes to the service's stderr and, from the
     Zenoh executor, on ``vbt/<robot>/<service>/log`` too, so that the recording has it. Stamped
     when logged."""
+
+    max_bytes: ClassVar[int] = 4 * MAX_LOG_TEXT + 1024  # UTF-8: up to 4 bytes a character
 
     level: LogLevel = LogLevel.INFO
     text: str = Field(max_length=MAX_LOG_TEXT)

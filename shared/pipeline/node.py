@@ -31,6 +31,9 @@ from typing import Any, ClassVar
 from shared.messages import Header, Message, ServiceState
 
 NS = 1_000_000_000
+# How far ahead of the receiver's clock a message's stamp may be [ns] (clock skew between
+# processes, or hosts whose clocks are synchronised); a stamp further ahead is rejected.
+FUTURE_TOLERANCE_NS = 20_000_000
 
 
 class StreamKind(enum.Enum):
@@ -50,6 +53,9 @@ class Input:
     queue: int = 16  # messages kept while the node is busy (the oldest go first)
     newest_only: bool = False  # keep only the newest (a segmenter works on the newest frame)
     required: bool = True  # a graph must have the service that publishes it
+    # The largest payload taken [bytes], checked before it is copied or decoded (None: the
+    # message type's own cap, Message.max_bytes).
+    max_bytes: int | None = None
 
 
 @dataclass(frozen=True)
@@ -93,6 +99,11 @@ class Node(abc.ABC):
     records_all: ClassVar[bool] = False
 
     MAX_ERRORS: ClassVar[int] = 8
+    # On the control path (bridge, controller, estimator) a handler's unexpected exception is a
+    # safety stop (``on_fault``), not only an error in health: see :func:`handle_fault`.
+    control_path: ClassVar[bool] = False
+    # Services whose sessions the executor tells this node about (``on_sessions``).
+    watches: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, rate_hz: float | None = None, sources: Mapping[str, str] | None = None) -> None:
         if rate_hz is not None and not rate_hz > 0:
@@ -131,6 +142,21 @@ class Node(abc.ABC):
     def on_request(self, name: str, now_ns: int) -> dict[str, Any]:
         raise ValueError(f"{self.service} answers no request {name!r}")
 
+    def input_max_bytes(self, port: str) -> int:
+        """The size cap of an input port [bytes] (a node may know better: a frame's declared size)."""
+        spec = self.inputs[port]
+        return spec.max_bytes if spec.max_bytes is not None else spec.message.max_bytes
+
+    def on_sessions(self, service: str, sessions: Mapping[str, int], now_ns: int) -> Emits:
+        """The live sessions of a watched ``service`` changed: sender id -> epoch (empty: gone).
+        Called before ``on_graph_ready`` with what is known then, and at each change after."""
+        return []
+
+    def on_fault(self, reason: str, now_ns: int) -> Emits:
+        """A handler raised unexpectedly (``reason`` says where and what); a control-path node
+        latches a safety stop here. Must not raise."""
+        return []
+
     def close(self) -> None:  # noqa: B027 (a hook)
         """Release the node's device (a camera, an arm connection)."""
 
@@ -162,3 +188,19 @@ class Node(abc.ABC):
 
     def header(self, stamp_ns: int, frame_id: str = "") -> Header:
         return Header(stamp_ns=stamp_ns, frame_id=frame_id)
+
+
+def handle_fault(node: Node, where: str, error: BaseException, now_ns: int) -> tuple[str, Emits]:
+    """The one policy of both executors for a handler that raised: the text goes to the node's
+    errors, and a control-path node is told (``on_fault``) so that it latches a stop. Returns the
+    text and what to publish. Whatever ``on_fault`` itself raises is swallowed (reported)."""
+    text = f"{where} raised {type(error).__name__}: {error}"
+    node.report_error(text)
+    if not node.control_path:
+        return text, []
+    try:
+        emits = node.on_fault(text, now_ns)
+    except Exception as inner:
+        node.report_error(f"on_fault raised {type(inner).__name__}: {inner}")
+        return text, []
+    return text, list(emits) if isinstance(emits, list | tuple) else []

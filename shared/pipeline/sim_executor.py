@@ -11,6 +11,11 @@ instant; a message published by a timer reaches its subscribers before the next 
 
 ``wire=True`` sends every message through the wire format (``encode`` then ``decode``), as the
 Zenoh executor does; by default messages are passed as they are (they are immutable values).
+
+Senders: every message's header names its node's session as ``sim-<service>``, epoch 1, and each
+node is told the sessions of the services it ``watches`` before the graph is ready. A handler
+that raises follows the Zenoh executor's policy (:func:`~shared.pipeline.node.handle_fault`): the
+error is kept (``faults``), a control-path node latches a stop, and the run goes on.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared.messages import Message, decode, encode
-from shared.pipeline.node import NS, Emit, Node
+from shared.pipeline.node import NS, Emit, Node, handle_fault
 
 _DELIVERY, _TIMER = 0, 1
 
@@ -88,6 +93,7 @@ class SimExecutor:
             if service not in self.by_name:
                 raise ValueError(f"a link for {stream!r}, but the graph has no node {service!r}")
         self._started = False
+        self.faults: list[str] = []  # handlers that raised: "service: where raised ..."
 
     def tap(self, callback: Tap) -> None:
         """Call ``callback`` with every published message (a recorder, a test's probe)."""
@@ -104,8 +110,8 @@ class SimExecutor:
         t_ns = round(tick * NS / node.rate_hz)
 
         def fire() -> None:
-            self._publish(node, node.on_timer(self.now_ns))
             self._schedule_timer(index, node, tick + 1)
+            self._call(node, "on_timer", node.on_timer, self.now_ns)
 
         self._push(t_ns, _TIMER, index, fire)
 
@@ -121,6 +127,7 @@ class SimExecutor:
                 raise TypeError(f"{stream} carries {spec.message.__name__}")
             seq = self._seq[stream]
             message.header.seq = seq
+            message.header.sender, message.header.epoch = sim_sender(node.service), 1
             self._seq[stream] = seq + 1
             if self.wire:
                 message = decode(type(message), encode(message))
@@ -149,9 +156,17 @@ class SimExecutor:
 
         def deliver() -> None:
             self.stats.delivered[key] += 1
-            self._publish(node, node.on_input(port, message, self.now_ns))
+            self._call(node, f"on_input({port!r})", node.on_input, port, message, self.now_ns)
 
         return deliver
+
+    def _call(self, node: Node, where: str, handler: Callable[..., list[Emit]], *args: object) -> None:
+        try:
+            emits = handler(*args)
+        except Exception as error:
+            text, emits = handle_fault(node, where, error, self.now_ns)
+            self.faults.append(f"{node.service}: {text}")
+        self._publish(node, emits)
 
     def _recording(self, node: Node, stream: str, payload: bytes, message: Message) -> Callable[[], None]:
         def record() -> None:
@@ -169,7 +184,11 @@ class SimExecutor:
         for node in self.nodes:
             self._publish(node, node.start(0))
         for node in self.nodes:
-            self._publish(node, node.on_graph_ready(0))
+            for service in node.watches:
+                live = {sim_sender(service): 1} if service in self.by_name else {}
+                self._call(node, "on_sessions", node.on_sessions, service, live, 0)
+        for node in self.nodes:
+            self._call(node, "on_graph_ready", node.on_graph_ready, 0)
         for index, node in enumerate(self.nodes):
             if node.rate_hz is not None:
                 self._schedule_timer(index, node, 0)
@@ -201,3 +220,8 @@ class SimExecutor:
     def close(self) -> None:
         for node in reversed(self.nodes):
             node.close()
+
+
+def sim_sender(service: str) -> str:
+    """The sender id of a service's messages in simulation."""
+    return f"sim-{service}"

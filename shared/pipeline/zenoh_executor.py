@@ -1,7 +1,7 @@
 """The Zenoh executor: one node on the wall clock, as one service of a graph spread over processes.
 
 :func:`run_node` gives a node the semantics of :class:`~shared.pipeline.sim_executor.SimExecutor`
-with real time (``time.time_ns()``) and real transport:
+with real time (:class:`SteadyClock`) and real transport:
 
 1. it opens a session (:func:`shared.bus.open_session`; a client waits for its router), declares
    a publisher per output, a bounded subscriber per input (``Input.queue`` messages, or only the
@@ -34,6 +34,24 @@ during a long ``start``); the declarations, the session and the node are closed,
 ``run_node`` returns normally, so the process exits 0: a stop on request is no failure. A signal
 that arrives while closing is ignored (closing takes milliseconds).
 
+Time: handlers are given :class:`SteadyClock` time, the wall clock read once at the start and
+advanced by the monotonic clock, so that every watchdog (deadman, estimate and measurement ages,
+stop durations) is immune to a step of the wall clock while stamps stay comparable across
+processes; a process started after a step is off by the step, and its stamps are refused as out
+of date or ahead (a stop, never a motion).
+
+Senders: every message published carries its session's Zenoh id and the service's epoch (the
+start's time) in ``Header.sender`` / ``Header.epoch``, and the service declares the session token
+``vbt/<robot>/alive/<service>/<zid>/<epoch>`` beside its liveliness token. An input is taken
+only from the live session of the service its source names (one session; two are refused as
+ambiguous), with a stamp at most ``FUTURE_TOLERANCE_NS`` ahead of this clock, and a payload
+within the port's size cap (dropped before it is even copied): anything else is counted as
+rejected, by reason (``executor.rejected.<port>.<reason>``), and never reaches the node. A node
+that ``watches`` services is told their sessions (``on_sessions``).
+
+Faults: a handler that raises follows :func:`~shared.pipeline.node.handle_fault`, the policy of
+both executors: counted, kept for health, and on the control path a latched stop.
+
 Health (``vbt/<robot>/<service>/health``): answered in the loop's thread between handlers, so the
 numbers are consistent; before the loop runs (during ``start``) Zenoh's thread answers
 ``starting`` without touching the node. The state is the node's ``health_state()``, but READY
@@ -50,7 +68,7 @@ import signal
 import threading
 import time
 import traceback
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from types import FrameType
@@ -70,6 +88,7 @@ from shared.bus import (
     Publisher,
     RawSample,
     RawSubscriber,
+    SessionWatcher,
     Subscriber,
     alive_key,
     check_service_name,
@@ -85,11 +104,21 @@ from shared.bus import (
     parse_data_key,
     request_key,
     robot_pattern,
+    session_key,
     source_key,
 )
-from shared.messages import Header, Health, LogLevel, Message, MessageError, ServiceState, encode
+from shared.messages import (
+    Header,
+    Health,
+    LogLevel,
+    Message,
+    MessageError,
+    ServiceState,
+    TactileFrame,
+    encode,
+)
 from shared.pipeline.config import BusConfig, check_robot_name
-from shared.pipeline.node import NS, Emit, Node
+from shared.pipeline.node import FUTURE_TOLERANCE_NS, NS, Emit, Node, handle_fault
 
 RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldest go
 # A recorder's loop wakes for a batch of samples, not for each (a wake-up per sample was a third of
@@ -102,6 +131,20 @@ MAX_PENDING_QUERIES = 64  # queries waiting for the loop; beyond, answered "busy
 DEGRADED_WINDOW_S = 10.0  # a handler fault this recent turns READY into DEGRADED
 
 
+class SteadyClock:
+    """Wall-clock time [ns] that never jumps: the wall clock read once, advanced by the monotonic
+    clock (see the module docstring). ``wall_ns`` and ``mono_ns`` are injectable for tests."""
+
+    def __init__(
+        self, wall_ns: Callable[[], int] = time.time_ns, mono_ns: Callable[[], int] = time.monotonic_ns
+    ) -> None:
+        self._mono_ns = mono_ns
+        self._offset = wall_ns() - mono_ns()
+
+    def now_ns(self) -> int:
+        return self._offset + self._mono_ns()
+
+
 class _SignalStop(SystemExit):
     """SIGINT or SIGTERM, raised in the main thread to end the node (and caught by run_node)."""
 
@@ -111,6 +154,10 @@ class _Port:
     name: str
     source: str
     subscriber: Subscriber[Message]
+
+    @property
+    def sender_service(self) -> str:
+        return self.source.split("/", 1)[0]
 
 
 @dataclass(frozen=True)
@@ -171,6 +218,9 @@ class _Executor:
         self.stop = stop
         self.cond = threading.Condition()  # guards what Zenoh's threads touch; wakes the loop
         self.started_mono = time.monotonic()
+        self.clock = SteadyClock()
+        self.epoch = self.clock.now_ns()  # this start's epoch (Header.epoch of what it publishes)
+        self.zid = ""  # the session's Zenoh id, once open
         # state shared with Zenoh's threads (under cond)
         self._queries: deque[_Query] = deque()
         self._looping = False
@@ -185,6 +235,10 @@ class _Executor:
         self._declared: list[zenoh.Queryable[None]] = []
         self._token: zenoh.LivelinessToken | None = None
         self._watcher: AliveWatcher | None = None
+        self._sessions: SessionWatcher | None = None
+        self._session_token: zenoh.LivelinessToken | None = None
+        self._sessions_seen = -1  # the session watcher's change count last told to the node
+        self._rejections: Counter[str] = Counter()  # "port.reason"
         self._delayed: list[tuple[int, int, Publisher[Message], Message]] = []  # (due, order, ...)
         self._order = 0
         self._graph_ready_done = False
@@ -259,6 +313,7 @@ class _Executor:
 
     def _serve(self, session: zenoh.Session, on_ready: Callable[[], None] | None) -> None:
         node = self.node
+        self.zid = str(session.zid())
         # From here on this thread's log lines also go on the bus (start's included). A recorder's
         # stay on stderr: it would record its own lines, and a failing write log about itself.
         if node.records_all:
@@ -267,9 +322,11 @@ class _Executor:
             self._log_publisher = LogPublisher(session, self.robot, self.service)
             self._remove_log_sink = install_log_sink(self._log_publisher)
         for stream, spec in node.outputs.items():
-            self._publishers[stream] = Publisher(
+            publisher: Publisher[Message] = Publisher(
                 session, data_key(self.robot, self.service, stream), spec.message, spec.kind
             )
+            publisher.sender, publisher.epoch = self.zid, self.epoch
+            self._publishers[stream] = publisher
         for port, source in node.sources.items():
             spec = node.inputs[port]
             subscriber: Subscriber[Message] = Subscriber(
@@ -278,6 +335,7 @@ class _Executor:
                 spec.message,
                 maxlen=1 if spec.newest_only else spec.queue,
                 condition=self.cond,
+                max_bytes=node.input_max_bytes(port),
             )
             self._ports.append(_Port(port, source, subscriber))
         if node.records_all:
@@ -287,6 +345,7 @@ class _Executor:
                 maxlen=RECORDING_QUEUE,
                 condition=self.cond,
                 notify_at=RECORDING_BATCH,
+                max_bytes=TactileFrame.max_bytes,  # the largest message there is
             )
         self._declared.append(
             session.declare_queryable(
@@ -298,7 +357,12 @@ class _Executor:
             self._declared.append(
                 session.declare_queryable(key, lambda q, n=name, k=key: self._on_query("request", n, k, q))
             )
-        self._publish(node.start(time.time_ns()), "start")
+        self._publish(node.start(self.clock.now_ns()), "start")
+        self._sessions = SessionWatcher(session, self.robot, self.cond)
+        # The session token first: whoever sees the service alive can find whom to trust.
+        self._session_token = session.liveliness().declare_token(
+            session_key(self.robot, self.service, self.zid, self.epoch)
+        )
         self._token = session.liveliness().declare_token(alive_key(self.robot, self.service))
         self._watcher = AliveWatcher(session, self.robot, self.cond)
         log(
@@ -322,8 +386,12 @@ class _Executor:
             closers.append(self._remove_log_sink)  # first: a line logged while closing is stderr's
         if self._token is not None:
             closers.append(self._token.undeclare)
+        if self._session_token is not None:
+            closers.append(self._session_token.undeclare)
         if self._watcher is not None:
             closers.append(self._watcher.close)
+        if self._sessions is not None:
+            closers.append(self._sessions.close)
         closers += [queryable.undeclare for queryable in self._declared]
         closers += [port.subscriber.close for port in self._ports]
         if self._recording is not None:
@@ -357,10 +425,11 @@ class _Executor:
                 self._publish_due()
                 for query in queries:
                     self._answer(query)
+                self._tell_sessions()
                 if graph_ready:
                     self._graph_ready_done = True
                     log(f"graph ready: {sorted(self.graph)} alive")
-                    self._call("on_graph_ready", self.node.on_graph_ready, time.time_ns())
+                    self._call("on_graph_ready", self.node.on_graph_ready, self.clock.now_ns())
                 for port, payload in inputs:
                     self._deliver(port, payload)
                 if self._recording is not None:
@@ -374,7 +443,7 @@ class _Executor:
                         self._counts["timer_overruns"] += skipped
                         tick += skipped
                     next_tick = anchor + round(tick * period_ns)
-                    self._call("on_timer", self.node.on_timer, time.time_ns())
+                    self._call("on_timer", self.node.on_timer, self.clock.now_ns())
         finally:
             with self.cond:
                 self._closing = True
@@ -390,6 +459,8 @@ class _Executor:
                 if self._stop_requested():
                     return None
                 if self._queries or self._graph_due() or any(p.subscriber.queue for p in self._ports):
+                    break
+                if self._sessions_due():
                     break
                 if self._recording is not None and len(self._recording.queue) >= RECORDING_BATCH:
                     break
@@ -423,6 +494,21 @@ class _Executor:
         if self._recording is not None:
             for sample in self._recording.queue.drain():
                 self._record(sample)
+
+    def _sessions_due(self) -> bool:
+        return bool(self.node.watches) and self._sessions is not None and (
+            self._sessions.changes != self._sessions_seen
+        )
+
+    def _tell_sessions(self) -> None:
+        """The watched services' sessions, to the node, once they changed (and once at first)."""
+        if not self._sessions_due():
+            return
+        assert self._sessions is not None
+        self._sessions_seen = self._sessions.changes
+        for service in self.node.watches:
+            live = self._sessions.sessions(service)
+            self._call("on_sessions", self.node.on_sessions, service, live, self.clock.now_ns())
 
     def _graph_due(self) -> bool:
         if self._graph_ready_done or self._watcher is None:
@@ -465,14 +551,50 @@ class _Executor:
             self._errors.append(text[:300])
             if self._log.first(("rejected", port.name, str(error)[:40])):
                 log(text, LogLevel.WARNING)
+            self._rejections[f"{port.name}.invalid"] += 1
             return
-        self._call(f"on_input({port.name!r})", self.node.on_input, port.name, message, time.time_ns())
+        now_ns = self.clock.now_ns()
+        why = self._untrusted(port, message.header, now_ns)
+        if why is not None:
+            reason, detail = why
+            self._rejections[f"{port.name}.{reason}"] += 1
+            if reason == "no_session" and not self._graph_ready_done:
+                return  # the sender's token is on its way: counted, but no fault of anyone's
+            port.subscriber.rejected += 1
+            text = f"input {port.name!r} ({port.source}) rejected: {detail}"
+            self._errors.append(text[:300])
+            if self._log.first(("untrusted", port.name, reason)):
+                log(text, LogLevel.WARNING)
+            return
+        self._call(f"on_input({port.name!r})", self.node.on_input, port.name, message, now_ns)
+
+    def _untrusted(self, port: _Port, header: Header, now_ns: int) -> tuple[str, str] | None:
+        """Why a decoded input is not taken (reason, text), or None: it comes from the one live
+        session of its source's service, in that session's epoch, and is not stamped ahead."""
+        service = port.sender_service
+        live = {} if self._sessions is None else self._sessions.sessions(service)
+        if not live:
+            return "no_session", f"no live session of {service!r}: whom to trust is unknown"
+        if len(live) > 1:
+            return "sender", f"{len(live)} live sessions of {service!r}: whom to trust is unknown"
+        ((zid, epoch),) = live.items()
+        if header.sender != zid:
+            return "sender", f"sent by {header.sender[:32]!r}, not by {service!r} ({zid})"
+        if header.epoch != epoch:
+            return "epoch", f"epoch {header.epoch} of {service!r}, whose session's is {epoch}"
+        if header.stamp_ns > now_ns + FUTURE_TOLERANCE_NS:
+            ahead = (header.stamp_ns - now_ns) / NS
+            return "future_stamp", f"stamped {ahead:.3g} s ahead of this clock"
+        return None
 
     def _call(self, where: str, handler: Callable[..., Any], *args: Any) -> None:
         try:
             emits = handler(*args)
         except Exception as error:
-            self._fault("handler_errors", f"{where} raised {type(error).__name__}: {error}", error)
+            text, emits = handle_fault(self.node, where, error, self.clock.now_ns())
+            self._fault("handler_errors", text, error)
+            if emits:
+                self._publish(emits, "on_fault")
             return
         self._publish(emits, where)
 
@@ -590,7 +712,7 @@ class _Executor:
             self._finish(item.key, item.query, payload)
             return
         try:
-            answer = self.node.on_request(item.name, time.time_ns())
+            answer = self.node.on_request(item.name, self.clock.now_ns())
             if not isinstance(answer, dict):
                 raise TypeError(f"on_request returned a {type(answer).__name__}, not a dict")
             payload = pack_answer(answer)
@@ -636,7 +758,7 @@ class _Executor:
             "state": state,
             "uptime_s": time.monotonic() - self.started_mono,
             "received": {p.name: p.subscriber.received for p in self._ports},
-            "rejected": {p.name: p.subscriber.rejected for p in self._ports},
+            "rejected": {p.name: p.subscriber.rejected + p.subscriber.oversize for p in self._ports},
             "published": {stream: p.published for stream, p in self._publishers.items()},
             "rates_hz": rates,
             "errors": errors,
@@ -658,6 +780,10 @@ class _Executor:
         details["executor.callback_errors"] = sum(p.subscriber.callback_errors for p in self._ports)
         for port in self._ports:
             details[f"executor.dropped.{port.name}"] = port.subscriber.dropped
+            if port.subscriber.oversize:
+                details[f"executor.rejected.{port.name}.oversize"] = port.subscriber.oversize
+        for key, count in self._rejections.items():
+            details[f"executor.rejected.{key}"] = count
         if self._log_publisher is not None:
             details["executor.log_lines"] = self._log_publisher.published
         if self._recording is not None:
