@@ -14,19 +14,31 @@ state is published (there is none), and it reconnects every ``reconnect_s``; onc
 still until the next twist command. A twist the arm refuses (its workspace box, its joint
 limits) stops it and is reported the same way, the connection kept.
 
+The bridge is the safety kernel (shared/command_gate.py): at graph-ready it binds to the
+controller's session (seen through its session token) and applies commands from that session
+only, fresh (stamped within two control periods, not ahead of its clock) and in order (each
+stream's sequence number increasing); every rejection is counted by reason in health. It owns
+the latch: the controller's STOPPED, the loss of the controller's session or a fault of its own
+stops the arm and latches; with ``resume = "on_request"`` (the controller's setting, every
+real-robot graph) only an operator's resume (``vbt resume``, its ``resume`` request) followed by
+the bound controller's RUNNING releases it, so a restarted controller never moves the arm by
+itself; with ``"auto"`` the RUNNING alone does.
+
 Inputs: ``twist`` (TwistCommand, controller/twist), ``safety`` (SafetyStatus, controller/safety,
-optional). Outputs: ``joint_state`` (JointState), ``applied_twist`` (AppliedTwist).
+optional). Outputs: ``joint_state`` (JointState), ``applied_twist`` (AppliedTwist). Request:
+``resume``.
 """
 
 from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from shared.command_gate import CommandGate, Latch, LatchReason
 from shared.controllers.base import TwistBounds
 from shared.devices.arm import Arm, ArmConnectionError, ArmError
 from shared.devices.kortex import KortexConfig
@@ -39,7 +51,7 @@ from shared.messages import (
     TwistCommand,
 )
 from shared.pipeline.config import NodeConfig
-from shared.pipeline.node import Emit, Emits, Input, Node, Output, StreamKind
+from shared.pipeline.node import FUTURE_TOLERANCE_NS, NS, Emit, Emits, Input, Node, Output, StreamKind
 from shared.safety import SafetyMode
 
 if TYPE_CHECKING:
@@ -91,10 +103,23 @@ class BridgeNode(Node):
         "joint_state": Output(JointState, StreamKind.STATE),
         "applied_twist": Output(AppliedTwist, StreamKind.STATE),
     }
+    requests = ("resume",)
+    control_path = True
+    watches = ("controller",)
+    MAX_COMMAND_PERIODS: ClassVar[int] = 2  # a command older than this many control periods is stale
 
-    def __init__(self, config: BridgeConfig, arm: Arm) -> None:
+    def __init__(
+        self,
+        config: BridgeConfig,
+        arm: Arm,
+        control_period_s: float = 0.02,
+        resume: Literal["auto", "on_request"] = "on_request",
+    ) -> None:
         super().__init__(config.rate_hz, config.inputs)
         self.config = config
+        self.gate = CommandGate(round(self.MAX_COMMAND_PERIODS * control_period_s * NS), FUTURE_TOLERANCE_NS)
+        self.latch = Latch(resume)
+        self.controller_sessions: dict[str, int] = {}
         self.bounds = config.bounds
         self.arm = arm
         self.running = False  # the graph is ready: commands move the arm
@@ -102,7 +127,6 @@ class BridgeNode(Node):
         self.connected = False
         self.arm_fault: str | None = None  # why the arm is not connected (None: it is)
         self.refusal: str | None = None  # the arm's last refusal, until a motion is accepted
-        self.safety_stopped = False  # the controller's safety says STOPPED
         self.next_connect_t = 0.0
         self.last_command_t: float | None = None
         self.deadman_stops = 0
@@ -126,12 +150,54 @@ class BridgeNode(Node):
         if begin is not None:
             begin(self.seconds(now_ns))
         self.running = True
+        if self.gate.bind(self.controller_sessions) is None:
+            live = self.controller_sessions
+            return self._latch(now_ns, LatchReason.NO_CONTROLLER, f"controller sessions {live}")
         return []
+
+    def on_sessions(self, service: str, sessions: Mapping[str, int], now_ns: int) -> Emits:
+        self.controller_sessions = dict(sessions)
+        if not self.running:
+            return []  # bound at graph-ready
+        binding = self.gate.binding
+        if binding is not None and binding.sender in sessions and len(sessions) == 1:
+            return []
+        if binding is not None:  # its session went, or another one came beside it
+            self.gate.unbind()
+            return self._latch(now_ns, LatchReason.CONTROLLER_LOST, f"sessions now {dict(sessions)}")
+        # Unbound: a (restarted) controller's session, bound if it is the only one and newer;
+        # the latch stays until released as usual.
+        self.gate.bind(sessions)
+        return []
+
+    def on_request(self, name: str, now_ns: int) -> dict[str, Any]:
+        if name != "resume":
+            return super().on_request(name, now_ns)
+        self.latch.request_resume(now_ns)
+        return {
+            "latched": self.latch.latched,
+            "reason": None if self.latch.reason is None else self.latch.reason.value,
+            "bound": self.gate.binding is not None,
+            "blocked_by": self.latch.blocker(),
+        }
+
+    def on_fault(self, reason: str, now_ns: int) -> Emits:
+        return self._latch(now_ns, LatchReason.FAULT, reason)
+
+    def _latch(self, now_ns: int, reason: LatchReason, detail: str) -> Emits:
+        """Latch a stop and stop the arm at once, moving or not."""
+        if self.latch.latch(reason, now_ns):
+            self.report_error(f"latched {reason.value}: {detail}")
+        if reason is LatchReason.SAFETY_STOP:
+            self.safety_stops += 1
+        return [self._stop(now_ns, AppliedReason.STOPPED, None)]
 
     def on_input(self, port: str, message: TwistCommand | SafetyStatus, now_ns: int) -> Emits:  # type: ignore[override]
         if isinstance(message, SafetyStatus):
             return self._on_safety(message, now_ns)
         t = self.seconds(now_ns)
+        if self.gate.check("twist", message.header, now_ns) is not None:
+            return []  # counted by reason; nothing reaches the arm, nothing is said to anyone
         self.commands += 1
         if not self.running:
             return [self._applied(now_ns, np.zeros(6), AppliedReason.NOT_STARTED, message)]
@@ -140,7 +206,7 @@ class BridgeNode(Node):
         twist = self.bounds.clamp(message.twist)
         # Six numbers: compared in Python, several times cheaper than numpy's calls on them.
         values = twist.tolist()
-        if self.safety_stopped and any(values):
+        if self.latch.latched and any(values):
             return [self._stop(now_ns, AppliedReason.STOPPED, message)]
         try:
             held = self.arm.send_twist(t, twist)
@@ -161,11 +227,16 @@ class BridgeNode(Node):
 
     def _on_safety(self, status: SafetyStatus, now_ns: int) -> Emits:
         stopped = status.mode is SafetyMode.STOPPED
-        was, self.safety_stopped = self.safety_stopped, stopped
-        if stopped and not was:
+        # A stop of the bound controller is honoured however late it comes; a RUNNING must be fresh.
+        if self.gate.check("safety", status.header, now_ns, fresh=not stopped) is not None:
+            return []
+        if stopped:
+            if self.latch.latched and self.latch.reason is LatchReason.SAFETY_STOP:
+                return []  # still stopped: stopped already
             # Stop at once, moving or not: the controller's zero twists may be late or lost.
-            self.safety_stops += 1
-            return [self._stop(now_ns, AppliedReason.STOPPED, None)]
+            return self._latch(now_ns, LatchReason.SAFETY_STOP, status.reason or "")
+        if status.mode is SafetyMode.RUNNING:
+            self.latch.on_running(status.header.stamp_ns)
         return []
 
     def on_timer(self, now_ns: int) -> Emits:
@@ -215,7 +286,12 @@ class BridgeNode(Node):
             "arm_fault": self.arm_fault,
             "refusal": self.refusal,
             "moving": self.moving,
-            "safety_stopped": self.safety_stopped,
+            "safety_stopped": self.latch.latched,
+            "latched": self.latch.latched,
+            "latch_reason": None if self.latch.reason is None else self.latch.reason.value,
+            "latches": self.latch.count,
+            "bound": None if self.gate.binding is None else self.gate.binding.sender,
+            **{f"rejected.{reason}": count for reason, count in sorted(self.gate.rejections.items())},
             "commands": self.commands,
             "deadman_stops": self.deadman_stops,
             "safety_stops": self.safety_stops,
@@ -355,8 +431,14 @@ ARMS: dict[str, Callable[[GraphConfig], Arm]] = {"sim": sim_arm, "kortex": korte
 
 
 def build(graph: GraphConfig) -> BridgeNode:
-    """The bridge of a graph, with the arm ``bridge.arm`` names."""
-    return BridgeNode(graph.bridge, ARMS[graph.bridge.arm](graph))
+    """The bridge of a graph, with the arm ``bridge.arm`` names, the controller's period and its
+    resume rule."""
+    return BridgeNode(
+        graph.bridge,
+        ARMS[graph.bridge.arm](graph),
+        control_period_s=1.0 / graph.controller.rate_hz,
+        resume=graph.controller.safety.resume,
+    )
 
 
 def main(graph: GraphConfig) -> None:

@@ -115,6 +115,9 @@ def test_sensor_twist_to_tool_matches_finite_differences_of_poses() -> None:
 # --- a bridge on a fake Gen3, driven by hand --------------------------------------------------------
 
 
+RIG = "rig-controller"  # the controller's session the rig's bridge binds to
+
+
 class Rig:
     """A BridgeNode with a KortexArm on a FakeGen3, all on the test's clock ``t`` [s]."""
 
@@ -125,7 +128,8 @@ class Rig:
         self.config = BridgeConfig(arm="kortex", kortex=self.kortex, reconnect_s=0.2, rate_hz=RATE_HZ)
         self.fake = FakeGen3.at(Q0, self.kortex.T_FT, clock=lambda: self.t)
         self.arm = KortexArm(self.kortex, self.config.bounds, self.fake.api)
-        self.node = BridgeNode(self.config, self.arm)
+        # resume "auto": a RUNNING status releases a stop (the latch's own rules: test_command_gate.py)
+        self.node = BridgeNode(self.config, self.arm, resume="auto")
         self.kinematics = self.kortex.kinematics()
         self.emitted: list[tuple[float, Emit]] = []
         self.seq = 0
@@ -141,18 +145,22 @@ class Rig:
 
     def start(self) -> None:
         self._keep(0.0, self.node.start(0))
+        self._keep(0.0, self.node.on_sessions("controller", {RIG: 1}, 0))
         self._keep(0.0, self.node.on_graph_ready(0))
 
     def command(self, t: float, twist: object) -> list[Emit]:
         ns = self._ns(t)
         self.seq += 1
-        message = TwistCommand(header=Header(stamp_ns=ns, seq=self.seq), twist=np.asarray(twist, dtype=float))
+        header = Header(stamp_ns=ns, seq=self.seq, sender=RIG, epoch=1)
+        message = TwistCommand(header=header, twist=np.asarray(twist, dtype=float))
         return self._keep(t, self.node.on_input("twist", message, ns))
 
     def safety(self, t: float, mode: SafetyMode) -> list[Emit]:
         ns = self._ns(t)
         reason = StopReason.NO_CONTACT if mode is SafetyMode.STOPPED else None
-        status = SafetyStatus(header=Header(stamp_ns=ns), mode=mode, reason=reason, since_ns=ns)
+        self.seq += 1
+        header = Header(stamp_ns=ns, seq=self.seq, sender=RIG, epoch=1)
+        status = SafetyStatus(header=header, mode=mode, reason=reason, since_ns=ns)
         return self._keep(t, self.node.on_input("safety", status, ns))
 
     def run(self, until: float, twist: object = None, every_s: float = 0.04) -> None:

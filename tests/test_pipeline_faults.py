@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from services.graph import FEATURE_GRAPH, GraphConfig, load_graph
+from services.resume import request_resume
 from services.tools.run import SimTrial
 from shared.controllers.base import ControllerError
 from shared.messages import AppliedReason, Message
@@ -192,7 +193,7 @@ def test_resume_on_request_waits_for_the_request(ask: bool) -> None:
     trial.run(until_s=FAULT_AT + 1.5)
     assert tape.streams["controller/safety"][-1][1].mode is SafetyMode.STOPPED
     if ask:
-        reply = trial.executor.request("controller", "resume")
+        reply = request_resume(trial.executor.request)
         assert reply["resumes"] is True, reply
     trial.run(until_s=FAULT_AT + 2.0)
     mode = tape.streams["controller/safety"][-1][1].mode

@@ -8,8 +8,9 @@ for another graph, e.g. the ``DIR/graph.json`` that `vbt up` writes).
   restarts. With ``--json``: ``{"services": {NAME: {"alive", "pid", "restarts", "health"}}}``.
   Exit 1 if a ``--require``d service is not alive (docker compose's health checks), or when the
   bus cannot be reached.
-- ``vbt resume``: asks the controller to resume after a safety stop (a real-robot graph resumes
-  only on request). It says whether it resumed, or what still blocks it.
+- ``vbt resume``: asks the bridge's latch and the controller to resume after a safety stop (a
+  real-robot graph resumes only on request; services/resume.py). It says whether it resumed, or
+  what still blocks it.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import sys
 from typing import Any
 
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
+from services.resume import request_resume
 from shared.bus import BusError, alive_services, open_session, query_all_health, request
 from shared.messages import Health
 
@@ -136,7 +138,8 @@ def cmd_resume(args: argparse.Namespace) -> int:
         graph = _tool_graph(args.config)
         check_router(graph)
         with open_session(graph.bus, "tool") as session:
-            answer = request(session, graph.robot, "controller", "resume", args.timeout)
+            robot, timeout = graph.robot, args.timeout
+            answer = request_resume(lambda service, name: request(session, robot, service, name, timeout))
     except ValueError as error:
         print(f"vbt resume: {error}", file=sys.stderr)
         return 2
@@ -144,12 +147,12 @@ def cmd_resume(args: argparse.Namespace) -> int:
         print(f"vbt resume: {error}", file=sys.stderr)
         return 1
     if "error" in answer:
-        print(f"vbt resume: the controller failed: {answer['error']}", file=sys.stderr)
+        print(f"vbt resume: {answer['error']}", file=sys.stderr)
         return 1
     if answer.get("resumes"):
         print("resumed: the controller moves the arm again")
         return 0
-    if answer.get("mode") == "running":
+    if answer.get("mode") == "running" and not answer.get("latched") and answer.get("blocked_by") is None:
         print("the controller is running: nothing to resume")
         return 0
     print(f"not resumed ({answer.get('mode')}): {answer.get('blocked_by')}")
