@@ -69,6 +69,8 @@ class BridgeConfig(NodeConfig):
     twist_upper: tuple[float, float, float, float, float, float] = _DEFAULT.upper
     arm_rate_hz: float = Field(250.0, ge=250.0)  # the simulated arm's integration rate
     reconnect_s: float = Field(1.0, gt=0.0, le=60.0)  # between tries to reach a lost arm
+    # A command stamped more than this many control periods ago is refused as stale.
+    max_command_age_periods: int = Field(2, ge=1, le=5)
     kortex: KortexConfig = KortexConfig()  # arm = "kortex" only
 
     @field_validator("twist_upper")
@@ -106,7 +108,6 @@ class BridgeNode(Node):
     requests = ("resume",)
     control_path = True
     watches = ("controller",)
-    MAX_COMMAND_PERIODS: ClassVar[int] = 2  # a command older than this many control periods is stale
 
     def __init__(
         self,
@@ -117,7 +118,8 @@ class BridgeNode(Node):
     ) -> None:
         super().__init__(config.rate_hz, config.inputs)
         self.config = config
-        self.gate = CommandGate(round(self.MAX_COMMAND_PERIODS * control_period_s * NS), FUTURE_TOLERANCE_NS)
+        max_age_ns = round(config.max_command_age_periods * control_period_s * NS)
+        self.gate = CommandGate(max_age_ns, FUTURE_TOLERANCE_NS)
         self.latch = Latch(resume)
         self.controller_sessions: dict[str, int] = {}
         self.bounds = config.bounds
@@ -196,11 +198,11 @@ class BridgeNode(Node):
         if isinstance(message, SafetyStatus):
             return self._on_safety(message, now_ns)
         t = self.seconds(now_ns)
+        if not self.running:
+            return [self._applied(now_ns, np.zeros(6), AppliedReason.NOT_STARTED, message)]
         if self.gate.check("twist", message.header, now_ns) is not None:
             return []  # counted by reason; nothing reaches the arm, nothing is said to anyone
         self.commands += 1
-        if not self.running:
-            return [self._applied(now_ns, np.zeros(6), AppliedReason.NOT_STARTED, message)]
         if not self.connected:  # nothing reaches the arm; it was stopped when it was lost
             return [self._applied(now_ns, np.zeros(6), AppliedReason.STOPPED, message)]
         twist = self.bounds.clamp(message.twist)
@@ -226,6 +228,8 @@ class BridgeNode(Node):
         return [self._applied(now_ns, twist, reason, message)]
 
     def _on_safety(self, status: SafetyStatus, now_ns: int) -> Emits:
+        if not self.running:
+            return []  # bound at graph-ready: nothing to check against before
         stopped = status.mode is SafetyMode.STOPPED
         # A stop of the bound controller is honoured however late it comes; a RUNNING must be fresh.
         if self.gate.check("safety", status.header, now_ns, fresh=not stopped) is not None:

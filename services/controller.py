@@ -39,7 +39,7 @@ from shared.messages import (
     TwistCommand,
 )
 from shared.pipeline.config import NodeConfig, Strict
-from shared.pipeline.node import Emit, Emits, Input, Node, Output, StreamKind
+from shared.pipeline.node import FUTURE_TOLERANCE_NS, Emit, Emits, Input, Node, Output, StreamKind
 from shared.safety import EstimateView, SafetyConfig, SafetyMode, SafetyMonitor, StopReason, Verdict, assess
 from shared.tactile_model import TactileModel
 
@@ -78,6 +78,15 @@ class ControllerNodeConfig(NodeConfig):
     latency_governor: LatencyGovernorSection = LatencyGovernorSection()
 
 
+# The stamps of captures an estimate carries: none may be ahead of the controller's clock.
+ESTIMATE_STAMPS = (
+    "last_contact_stamp_ns",
+    "last_measurement_stamp_ns",
+    "applied_measurement_stamp_ns",
+    "corner_stamp_ns",
+)
+
+
 class ControllerNode(Node):
     service = "controller"
     inputs: ClassVar[Mapping[str, Input]] = {
@@ -89,6 +98,7 @@ class ControllerNode(Node):
         "safety": Output(SafetyStatus),
     }
     requests = ("resume",)
+    control_path = True
 
     def __init__(self, config: ControllerNodeConfig, controller: Controller) -> None:
         super().__init__(config.rate_hz, config.inputs)
@@ -116,12 +126,35 @@ class ControllerNode(Node):
         self.steps = 0
         self.stops = 0
         self.solver_failures = 0
+        self.future_estimates = 0  # refused: a stamp inside them is ahead of this clock
 
     def on_input(self, port: str, message: Any, now_ns: int) -> Emits:
         if port == "applied_twist":
             self.controller.note_applied(message.twist)
             return []
+        ahead = self._ahead(message, now_ns)
+        if ahead is not None:
+            # A capture in the future would make every age negative and no staleness fire: the
+            # estimate is refused (its silence stops the arm within three periods).
+            self.future_estimates += 1
+            self.report_error(f"estimate refused: its {ahead} is ahead of this clock")
+            return []
         return self._step(now_ns, message)
+
+    @staticmethod
+    def _ahead(estimate: FeatureEstimate, now_ns: int) -> str | None:
+        """The name of a stamp inside ``estimate`` ahead of ``now_ns`` beyond the tolerance."""
+        limit = now_ns + FUTURE_TOLERANCE_NS
+        for name in ESTIMATE_STAMPS:
+            stamp = getattr(estimate, name)
+            if stamp is not None and stamp > limit:
+                return name
+        return None
+
+    def on_fault(self, reason: str, now_ns: int) -> Emits:
+        t = self.seconds(now_ns)
+        self.safety.fail(t, StopReason.FAULT)
+        return self._publish(now_ns, StopReason.FAULT, np.zeros(6), None)
 
     def on_timer(self, now_ns: int) -> Emits:
         t = self.seconds(now_ns)
@@ -228,6 +261,7 @@ class ControllerNode(Node):
             "reason": None if self.safety.reason is None else self.safety.reason.value,
             "steps": self.steps,
             "solver_failures": self.solver_failures,
+            "future_estimates": self.future_estimates,
             "vmax_mps": self.controller.config.vmax,
             "latency_s": None if self.latency_s is None else round(self.latency_s, 4),
             "speed_factor": round(self.speed_factor, 3),

@@ -46,6 +46,7 @@ class EstimatorConfig(NodeConfig):
 
 class EstimatorNode(Node):
     service = "estimator"
+    control_path = True
     inputs: ClassVar[Mapping[str, Input]] = {
         "measurement": Input(ContourMeasurement, "segmenter/measurement", queue=16),
         "joint_state": Input(JointState, "bridge/joint_state", queue=1, newest_only=True),
@@ -68,6 +69,7 @@ class EstimatorNode(Node):
         self.frames = 0
         self.dropped_future = 0
         self.init_failures = 0
+        self.fault: str | None = None  # latched by an unexpected exception: no estimate again
 
     def on_input(self, port: str, message: Any, now_ns: int) -> Emits:
         if port == "joint_state":
@@ -76,7 +78,15 @@ class EstimatorNode(Node):
             self.pending.append(message)
         return []
 
+    def on_fault(self, reason: str, now_ns: int) -> Emits:
+        # An estimate after a fault could be anything: none at all, so the controller stops
+        # (no estimate) within its three periods; the reason stays in health. Only a restart clears it.
+        self.fault = reason
+        return []
+
     def on_timer(self, now_ns: int) -> Emits:
+        if self.fault is not None:
+            return []
         js = self.joint_state
         # Without the arm's motion no estimate is honest: the controller will stop. A joint state
         # stamped ahead of this clock by as much is no fresher (the hosts' clocks disagree).
@@ -154,6 +164,8 @@ class EstimatorNode(Node):
         )
 
     def health_state(self) -> ServiceState:
+        if self.fault is not None:
+            return ServiceState.DEGRADED
         return ServiceState.READY if self.joint_state is not None else ServiceState.STARTING
 
     def health_details(self) -> dict[str, float | int | str | bool | None]:
@@ -164,6 +176,7 @@ class EstimatorNode(Node):
             "missing_frames": self.missing_frames,
             "dropped_future": self.dropped_future,
             "init_failures": self.init_failures,
+            "fault": self.fault,
             **{f"updates_{k}": v for k, v in counts.items()},
         }
 

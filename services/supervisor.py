@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -41,12 +42,14 @@ from shared.bus import (
     BusError,
     OpenCancelledError,
     RawSample,
+    SessionWatcher,
     health_key,
     open_session,
     parse_data_key,
     query_all_health,
     request,
     subscribe_robot,
+    untrusted_sender,
 )
 from shared.messages import (
     Header,
@@ -61,6 +64,7 @@ from shared.messages import (
     decode,
     encode,
 )
+from shared.pipeline.node import FUTURE_TOLERANCE_NS
 from shared.safety import SafetyMode
 
 BACKOFF_START_S = 0.5
@@ -246,6 +250,10 @@ class BusWatch:
         self.safety: SafetyStatus | None = None
         self._newest_measurement_ns: int | None = None
         self.rejected = 0
+        # Whom to trust: the sessions of the services (set once the supervisor's session is open;
+        # until then nothing is taken). Rejections and invalid reports go in the summary.
+        self.sessions: SessionWatcher | None = None
+        self.errors: list[str] = []
 
     def on_sample(self, sample: RawSample) -> None:
         parsed = parse_data_key(sample.key)
@@ -257,9 +265,21 @@ class BusWatch:
             return
         try:
             message = decode(model, sample.payload)
-        except MessageError:
+        except MessageError as error:
             with self.lock:
                 self.rejected += 1
+                self._error(f"{service}/{stream}: {error}")
+            return
+        live = {} if self.sessions is None else self.sessions.sessions(service)
+        why = untrusted_sender(service, live, message.header)
+        if why is None and message.header.stamp_ns > time.time_ns() + FUTURE_TOLERANCE_NS:
+            why = ("future_stamp", "stamped ahead of the supervisor's clock")
+        if why is None and isinstance(message, TrialReport):
+            why = report_problem(message)
+        if why is not None:
+            with self.lock:
+                self.rejected += 1
+                self._error(f"{service}/{stream} rejected ({why[0]}): {why[1]}")
             return
         with self.lock:
             if isinstance(message, TwistCommand):
@@ -280,10 +300,36 @@ class BusWatch:
                     self.run_start_ns = message.header.stamp_ns - round(message.t_s * 1e9)
                 self.status = message
             elif isinstance(message, TrialReport):
-                self.report = message
+                if self.report is None:  # the first valid one: a later one never overwrites it
+                    self.report = message
+                else:
+                    self._error("referee/report: a second report, ignored")
+
+    def _error(self, text: str) -> None:
+        """Kept for the summary (under the lock); the first few only."""
+        if len(self.errors) < MAX_SUMMARY_ERRORS:
+            self.errors.append(text[:300])
 
     def _t(self, stamp_ns: int) -> float | None:
         return None if self.run_start_ns is None else round((stamp_ns - self.run_start_ns) / 1e9, 3)
+
+
+MAX_SUMMARY_ERRORS = 32
+REPORT_RMSE = ("r", "beta", "alpha", "delta")
+
+
+def report_problem(report: TrialReport) -> tuple[str, str] | None:
+    """What makes a referee's report unusable for the summary, or None: its completion and RMSE."""
+    metrics = report.metrics
+    completion = metrics.get("completion")
+    if not isinstance(completion, int | float) or not 0.0 <= completion <= 1.0:
+        return "invalid_report", f"completion {completion!r} is not a share in [0, 1]"
+    rmse = metrics.get("rmse")
+    if not isinstance(rmse, dict) or set(rmse) != set(REPORT_RMSE):
+        return "invalid_report", f"rmse must hold {list(REPORT_RMSE)}, got {rmse!r}"[:200]
+    if not all(isinstance(v, int | float) and math.isfinite(v) and v >= 0 for v in rmse.values()):
+        return "invalid_report", f"rmse values must be finite and >= 0, got {rmse!r}"[:200]
+    return None
 
 
 WATCHED: dict[tuple[str, str], type[Message]] = {
@@ -335,6 +381,7 @@ class Supervisor:
             with open_session(
                 self.graph.bus, "tool", wake=self._wake, cancelled=lambda: self.stop_signal is not None
             ) as session:
+                self.watch.sessions = SessionWatcher(session, self.graph.robot)
                 # Only the streams it reads (not the frames: 8 MB/s it has no use for).
                 subscribers = [
                     subscribe_robot(session, self.graph.robot, self.watch.on_sample, pattern=f"{s}/{t}")
@@ -356,6 +403,7 @@ class Supervisor:
                     queryable.undeclare()
                     for subscriber in subscribers:
                         subscriber.close()
+                    self.watch.sessions.close()
         except _RouterDownError:
             if self.stop_signal is None:  # a signal during the wait is a stop, not a router failure
                 _log("the router did not come up: stopping")
@@ -472,12 +520,21 @@ class Supervisor:
             _log(f"no report from the referee: {error}")
             return
         if "metrics" in answer:
-            with self.watch.lock:
-                self.watch.report = TrialReport(
+            try:
+                report = TrialReport(
                     header=Header(stamp_ns=time.time_ns()),
                     end_reason=answer["end_reason"],
                     metrics=answer["metrics"],
                 )
+            except (KeyError, ValueError, TypeError) as error:
+                report, why = None, ("invalid_report", f"{type(error).__name__}: {error}")
+            else:
+                why = report_problem(report)
+            with self.watch.lock:
+                if why is not None:
+                    self.watch._error(f"referee/metrics rejected ({why[0]}): {why[1]}")
+                elif self.watch.report is None:
+                    self.watch.report = report
 
     def _answer_health(self, query: Any) -> None:
         # On a Zenoh thread: nothing may escape.
@@ -518,6 +575,7 @@ class Supervisor:
             report = self.watch.report
             latencies = list(self.watch.latencies_ms)
             stops = list(self.watch.stops)
+            errors = list(self.watch.errors)
         trials = []
         if report is not None:
             metrics = dict(report.metrics)
@@ -545,6 +603,7 @@ class Supervisor:
             "services": services,
             "latency_ms": {"capture_to_twist": percentiles(latencies)},
             "safety_stops": stops,
+            "errors": errors,
             "recording": sorted(str(p) for p in self.out.glob("*.mcap")),
             "wall_time_s": round(time.monotonic() - self.t_start, 2),
         }
@@ -552,7 +611,7 @@ class Supervisor:
     def _print_summary(self, summary: dict[str, Any]) -> None:
         trial = summary["trials"][0] if summary["trials"] else None
         if trial is not None:
-            rmse = ", ".join(f"{k} {v:.3g}" for k, v in trial["rmse"].items())
+            rmse = ", ".join(f"{k} {v:.3g}" for k, v in trial.get("rmse", {}).items())
             _log(f"{trial['end_reason']}, completion {trial['completion']:.0%}, rmse {rmse}")
         latency = summary["latency_ms"]["capture_to_twist"]
         if latency["median"] is not None:

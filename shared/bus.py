@@ -31,7 +31,7 @@ import threading
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar
 
@@ -517,6 +517,7 @@ class RawSample:
     key: str
     payload: bytes
     received_ns: int  # wall clock at arrival
+    oversize: int = 0  # the size of a payload over the cap [bytes], dropped unread (payload b"")
 
 
 class SampleQueue:
@@ -611,10 +612,13 @@ class RawSubscriber:
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 return  # publishers here never delete
-            if self.max_bytes is not None and len(sample.payload) > self.max_bytes:
+            size = len(sample.payload)
+            if self.max_bytes is not None and size > self.max_bytes:
+                # Not copied: the reader is told of it (a marker in the queue), rejects and counts it.
                 self.oversize += 1
-                return
-            item = RawSample(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+                item = RawSample(str(sample.key_expr), b"", time.time_ns(), oversize=size)
+            else:
+                item = RawSample(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
             if self.callback is None:
                 self.queue.push(item)
             else:
@@ -676,8 +680,13 @@ class Subscriber(Generic[M]):
         """Payloads over the size cap, dropped unread."""
         return self._raw.oversize
 
-    def decode(self, payload: bytes) -> M:
-        """The message in ``payload``; MessageError (counted as a rejection) if it is not one."""
+    def decode(self, payload: bytes, oversize: int = 0) -> M:
+        """The message in ``payload``; MessageError (counted as a rejection) if it is not one
+        (``oversize``: the size of a payload the cap dropped)."""
+        if oversize:
+            self.rejected += 1
+            self.last_rejection = f"payload of {oversize} bytes, over the cap of {self._raw.max_bytes}"
+            raise MessageError(self.last_rejection)
         try:
             return decode(self.message, payload)
         except MessageError as error:
@@ -695,7 +704,7 @@ class Subscriber(Generic[M]):
             if item is None:
                 return None
             with contextlib.suppress(MessageError):
-                return self.decode(item.payload)
+                return self.decode(item.payload, item.oversize)
 
     def close(self) -> None:
         self._raw.close()
@@ -763,6 +772,21 @@ class AliveWatcher:
     def close(self) -> None:
         with contextlib.suppress(zenoh.ZError):
             self._subscriber.undeclare()
+
+
+def untrusted_sender(service: str, live: Mapping[str, int], header: Header) -> tuple[str, str] | None:
+    """Why a message said to be from ``service`` is not taken (reason, text), given the service's
+    live sessions (zid -> epoch); None if it comes from the one live session, in its epoch."""
+    if not live:
+        return "no_session", f"no live session of {service!r}: whom to trust is unknown"
+    if len(live) > 1:
+        return "sender", f"{len(live)} live sessions of {service!r}: whom to trust is unknown"
+    ((zid, epoch),) = live.items()
+    if header.sender != zid:
+        return "sender", f"sent by {header.sender[:32]!r}, not by {service!r} ({zid})"
+    if header.epoch != epoch:
+        return "epoch", f"epoch {header.epoch} of {service!r}, whose session's is {epoch}"
+    return None
 
 
 class SessionWatcher:

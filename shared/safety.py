@@ -42,6 +42,7 @@ class StopReason(enum.StrEnum):
     NO_ESTIMATE = "no_estimate"  # the estimator fell silent
     INVALID_ESTIMATE = "invalid_estimate"  # NaN, infinity or an impossible state
     SOLVER_FAILURE = "solver_failure"
+    FAULT = "fault"  # a handler of the controller raised unexpectedly (a bug: see its health)
 
 
 class Verdict(enum.StrEnum):

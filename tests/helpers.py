@@ -18,6 +18,7 @@ from pathlib import Path
 import zenoh
 
 from shared.bus import alive_services
+from shared.messages import Header, Message
 from shared.pipeline.config import BusConfig
 from shared.pipeline.node import Node
 from shared.pipeline.zenoh_executor import run_node
@@ -106,3 +107,34 @@ def running(
     assert not hung, f"{hung} did not stop"
     if failures:
         raise failures[0][1]
+
+
+class Impersonation:
+    """A tool session standing in for ``service``: its session token (so that subscribers trust
+    what it sends as that service's) and headers naming it as the sender."""
+
+    def __init__(self, tool: zenoh.Session, robot: str, service: str, epoch: int | None = None) -> None:
+        from shared.bus import session_key
+
+        self.zid = str(tool.zid())
+        self.epoch = time.time_ns() if epoch is None else epoch
+        self.seq = 0
+        self.token = tool.liveliness().declare_token(session_key(robot, service, self.zid, self.epoch))
+
+    def header(self, stamp_ns: int | None = None, seq: int | None = None) -> Header:
+        """A header of the next message: stamped now (or ``stamp_ns``), numbered on (or ``seq``)."""
+        self.seq += 1
+        return Header(
+            stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
+            seq=self.seq if seq is None else seq,
+            sender=self.zid,
+            epoch=self.epoch,
+        )
+
+    def signed(self, message: Message) -> Message:
+        """``message`` as this service would send it (its header's sender and epoch replaced)."""
+        header = message.header.model_copy(update={"sender": self.zid, "epoch": self.epoch})
+        return message.model_copy(update={"header": header})
+
+    def close(self) -> None:
+        self.token.undeclare()

@@ -72,7 +72,7 @@ from shared.pipeline.config import BusConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output, StreamKind
 from shared.pipeline.zenoh_executor import run_node
 from shared.safety import SafetyMode, StopReason
-from tests.helpers import free_port, wait_until
+from tests.helpers import Impersonation, free_port, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -357,8 +357,9 @@ def test_malformed_inputs_are_rejected_and_counted(bus: BusConfig, tool: zenoh.S
         with_twist([5.0, 0, 0, 0, 0, 0]),  # 5 m/s
     ]
     node = Sink()
+    src = Impersonation(tool, robot, "src")  # the one session the sink trusts on src/twist
     with running(node, robot, bus, tool=tool):
-        put_raw(tool, data_key(robot, "src", "twist"), [*bad, encode(valid)])
+        put_raw(tool, data_key(robot, "src", "twist"), [*bad, encode(src.signed(valid))])
         assert wait_until(lambda: len(node.got) == 1)
         time.sleep(0.05)
         answer = health(tool, robot, "sink")
@@ -375,8 +376,9 @@ def test_a_raising_handler_is_reported_and_the_node_goes_on(
 ) -> None:
     node = Sink()
     key = data_key(robot, "src", "twist")
+    src = Impersonation(tool, robot, "src")
     with running(node, robot, bus, tool=tool):
-        put_raw(tool, key, [encode(twist(x)) for x in (1.5, -0.1, 1.6, 0.02)])
+        put_raw(tool, key, [encode(src.signed(twist(x))) for x in (1.5, -0.1, 1.6, 0.02)])
         assert wait_until(lambda: len(node.got) == 4)
         answer = health(tool, robot, "sink")
     assert [m.twist[0] for m in node.got] == [1.5, -0.1, 1.6, 0.02]  # it kept running
@@ -572,6 +574,9 @@ def test_newest_only_keeps_the_newest_of_a_burst(bus: BusConfig, tool: zenoh.Ses
     node = Burst()
     a = Publisher(tool, data_key(robot, "src", "a"), TwistCommand)
     b = Publisher(tool, data_key(robot, "src", "b"), TwistCommand)
+    src = Impersonation(tool, robot, "src")
+    for publisher in (a, b):
+        publisher.sender, publisher.epoch = src.zid, src.epoch
     with running(node, robot, bus, tool=tool):
         a.put(twist())
         assert wait_until(lambda: node.got == [("newest", 0)])
@@ -718,6 +723,8 @@ def test_peers_on_loopback(robot: str) -> None:
     node = Sink()
     with running(node, robot, listener), open_session(dialer, "tool") as peer_tool:
         publisher = Publisher(peer_tool, data_key(robot, "src", "twist"), TwistCommand)
+        src = Impersonation(peer_tool, robot, "src")
+        publisher.sender, publisher.epoch = src.zid, src.epoch
         assert wait_until(lambda: publisher.matched)
         publisher.put(twist(0.03))
         assert wait_until(lambda: len(node.got) == 1)

@@ -50,7 +50,7 @@ from shared.messages import (
 from shared.pipeline.config import BusConfig
 from shared.pipeline.node import Node
 from shared.safety import SafetyMode, StopReason
-from tests.helpers import free_port, running, unique_robot, wait_until
+from tests.helpers import Impersonation, free_port, running, unique_robot, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -315,6 +315,8 @@ def out_of_range(model: type[Message]) -> list[Bad]:
             (patched(m, depth_m=np.full((HGT, W), -0.02, np.float32)), "depths must be positive"),
             (patched(m, depth_m=np.full((10, 10), 0.02, np.float32)), "does not match the image"),
             (patched(m, rgb=np.zeros((HGT, W, 3), np.float32)), "dtype uint8"),
+            # Twice the declared size: over the segmenter's cap, dropped before it is even copied.
+            (patched(m, rgb=np.zeros((2 * HGT, W, 3), np.uint8)), "image"),
         ]
     raise AssertionError(f"no out-of-range sample of {model.__name__}")
 
@@ -384,6 +386,9 @@ def test_bad_inputs_are_rejected_counted_and_never_reach_the_node(
     node = build_node(service, make_graph(robot))
     assert node.inputs, f"{service} has no input port"
     log = InputLog(node)
+    # The tool stands in for each source's service: only its valid messages may reach the node.
+    senders = {source.split("/")[0] for source in node.sources.values()}
+    impersonations = {s: Impersonation(tool, robot, s) for s in senders}
     with running([node], robot, bus, [service], tool=tool):
         publishers = {}
         for port, source in node.sources.items():
@@ -400,13 +405,20 @@ def test_bad_inputs_are_rejected_counted_and_never_reach_the_node(
                     lambda port=port, k=k: health(tool, robot, service).rejected.get(port) == k, 3.0, 0.005
                 ), f"{service}.{port}: bad payload {k} not rejected"
                 latest = health(tool, robot, service).errors[-1]  # the executor's, newest last
+                if len(payload) > node.input_max_bytes(port):
+                    reason = "over the cap"  # dropped before it is even copied, let alone decoded
                 assert latest.startswith(f"input {port!r}") and reason in latest, latest
             expected[port] = len(bad)
         answer = health(tool, robot, service)
         assert answer.rejected == expected and answer.received == expected
         assert not any(log.calls.values()), f"{service} saw bad input: {dict(log.calls)}"
         # The node kept running: one valid message per port reaches it, exactly once.
-        valid = {port: valid_message(node.inputs[port].message) for port in publishers}
+        valid = {
+            port: impersonations[node.sources[port].split("/")[0]].signed(
+                valid_message(node.inputs[port].message)
+            )
+            for port in publishers
+        }
         for port, publisher in publishers.items():
             publisher.put(encode(valid[port]))
         assert wait_until(lambda: all(len(log.calls[p]) == 1 for p in publishers), 5.0), dict(log.calls)
@@ -414,6 +426,8 @@ def test_bad_inputs_are_rejected_counted_and_never_reach_the_node(
         after = health(tool, robot, service)
         for publisher in publishers.values():
             publisher.undeclare()
+    for impersonation in impersonations.values():
+        impersonation.close()
     assert {p: len(c) for p, c in log.calls.items()} == dict.fromkeys(publishers, 1)
     for port, (got,) in log.calls.items():
         assert encode(got) == encode(valid[port])
@@ -432,6 +446,7 @@ def test_bad_commands_move_nothing_and_one_good_command_moves_once(
         tool, robot, lambda s: applied.append(s.payload), pattern="bridge/applied_twist"
     )
     key = source_key(robot, bridge.sources["twist"])
+    controller = Impersonation(tool, robot, "controller")  # the session the bridge binds to
     with running([bridge], robot, bus, ["bridge"], tool=tool):
         publisher = tool.declare_publisher(key)
         assert wait_until(lambda: publisher.matching_status.matching)
@@ -443,12 +458,13 @@ def test_bad_commands_move_nothing_and_one_good_command_moves_once(
             assert wait_until(rejected, 3.0, 0.005)
         time.sleep(0.3)  # what a command would cause comes within a few ms, a deadman stop in 0.1 s
         assert applied == [], [decode(AppliedTwist, p) for p in applied]
-        command = valid_message(TwistCommand)
+        command = TwistCommand(header=controller.header(), twist=valid_message(TwistCommand).twist)
         publisher.put(encode(command))
         assert wait_until(lambda: len(applied) >= 1)
         time.sleep(0.3)
         publisher.undeclare()
     watcher.close()
+    controller.close()
     answers = [decode(AppliedTwist, p) for p in applied]
     commanded = [a for a in answers if a.command_seq is not None]
     assert len(commanded) == 1, answers

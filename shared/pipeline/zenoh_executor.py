@@ -106,6 +106,7 @@ from shared.bus import (
     robot_pattern,
     session_key,
     source_key,
+    untrusted_sender,
 )
 from shared.messages import (
     Header,
@@ -430,8 +431,8 @@ class _Executor:
                     self._graph_ready_done = True
                     log(f"graph ready: {sorted(self.graph)} alive")
                     self._call("on_graph_ready", self.node.on_graph_ready, self.clock.now_ns())
-                for port, payload in inputs:
-                    self._deliver(port, payload)
+                for port, item in inputs:
+                    self._deliver(port, item)
                 if self._recording is not None:
                     for sample in self._recording.queue.drain():
                         self._record(sample)
@@ -451,7 +452,7 @@ class _Executor:
 
     def _wait_for_work(
         self, next_tick: int | None
-    ) -> tuple[list[_Query], list[tuple[_Port, bytes]], bool] | None:
+    ) -> tuple[list[_Query], list[tuple[_Port, RawSample]], bool] | None:
         """Sleep until there is something to do; then take the queries, one input per port and
         whether the graph just became ready. None once ``stop`` is set."""
         with self.cond:
@@ -486,7 +487,7 @@ class _Executor:
             for port in self._ports:
                 item = port.subscriber.queue.pop()
                 if item is not None:
-                    inputs.append((port, item.payload))
+                    inputs.append((port, item))
             return queries, inputs, self._graph_due()
 
     def _record_rest(self) -> None:
@@ -496,8 +497,10 @@ class _Executor:
                 self._record(sample)
 
     def _sessions_due(self) -> bool:
-        return bool(self.node.watches) and self._sessions is not None and (
-            self._sessions.changes != self._sessions_seen
+        return (
+            bool(self.node.watches)
+            and self._sessions is not None
+            and (self._sessions.changes != self._sessions_seen)
         )
 
     def _tell_sessions(self) -> None:
@@ -513,7 +516,12 @@ class _Executor:
     def _graph_due(self) -> bool:
         if self._graph_ready_done or self._watcher is None:
             return False
-        return self.graph <= self._watcher.alive | {self.service}
+        if not self.graph <= self._watcher.alive | {self.service}:
+            return False
+        # A watched service's session token comes beside its liveliness token: wait for it too,
+        # so that the node binds to it at graph-ready (a node with no watches waits for nothing).
+        watched = [s for s in self.node.watches if s in self.graph]
+        return self._sessions is not None and all(self._sessions.sessions(s) for s in watched)
 
     def _record(self, sample: RawSample) -> None:
         """Hand a recorder one sample of the robot's keys (data keys only), with its header's
@@ -543,15 +551,15 @@ class _Executor:
             seq,
         )
 
-    def _deliver(self, port: _Port, payload: bytes) -> None:
+    def _deliver(self, port: _Port, item: RawSample) -> None:
         try:
-            message = port.subscriber.decode(payload)
+            message = port.subscriber.decode(item.payload, item.oversize)
         except MessageError as error:
             text = f"input {port.name!r} ({port.source}) rejected: {error}"
             self._errors.append(text[:300])
             if self._log.first(("rejected", port.name, str(error)[:40])):
                 log(text, LogLevel.WARNING)
-            self._rejections[f"{port.name}.invalid"] += 1
+            self._rejections[f"{port.name}.{'oversize' if item.oversize else 'invalid'}"] += 1
             return
         now_ns = self.clock.now_ns()
         why = self._untrusted(port, message.header, now_ns)
@@ -573,15 +581,9 @@ class _Executor:
         session of its source's service, in that session's epoch, and is not stamped ahead."""
         service = port.sender_service
         live = {} if self._sessions is None else self._sessions.sessions(service)
-        if not live:
-            return "no_session", f"no live session of {service!r}: whom to trust is unknown"
-        if len(live) > 1:
-            return "sender", f"{len(live)} live sessions of {service!r}: whom to trust is unknown"
-        ((zid, epoch),) = live.items()
-        if header.sender != zid:
-            return "sender", f"sent by {header.sender[:32]!r}, not by {service!r} ({zid})"
-        if header.epoch != epoch:
-            return "epoch", f"epoch {header.epoch} of {service!r}, whose session's is {epoch}"
+        why = untrusted_sender(service, live, header)
+        if why is not None:
+            return why
         if header.stamp_ns > now_ns + FUTURE_TOLERANCE_NS:
             ahead = (header.stamp_ns - now_ns) / NS
             return "future_stamp", f"stamped {ahead:.3g} s ahead of this clock"
@@ -758,7 +760,7 @@ class _Executor:
             "state": state,
             "uptime_s": time.monotonic() - self.started_mono,
             "received": {p.name: p.subscriber.received for p in self._ports},
-            "rejected": {p.name: p.subscriber.rejected + p.subscriber.oversize for p in self._ports},
+            "rejected": {p.name: p.subscriber.rejected for p in self._ports},
             "published": {stream: p.published for stream, p in self._publishers.items()},
             "rates_hz": rates,
             "errors": errors,
@@ -780,8 +782,6 @@ class _Executor:
         details["executor.callback_errors"] = sum(p.subscriber.callback_errors for p in self._ports)
         for port in self._ports:
             details[f"executor.dropped.{port.name}"] = port.subscriber.dropped
-            if port.subscriber.oversize:
-                details[f"executor.rejected.{port.name}.oversize"] = port.subscriber.oversize
         for key, count in self._rejections.items():
             details[f"executor.rejected.{key}"] = count
         if self._log_publisher is not None:
