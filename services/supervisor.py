@@ -44,12 +44,12 @@ from shared.bus import (
     RawSample,
     SessionWatcher,
     health_key,
+    input_problem,
     open_session,
     parse_data_key,
     query_all_health,
     request,
     subscribe_robot,
-    untrusted_sender,
 )
 from shared.messages import (
     Header,
@@ -64,7 +64,6 @@ from shared.messages import (
     decode,
     encode,
 )
-from shared.pipeline.node import FUTURE_TOLERANCE_NS
 from shared.safety import SafetyMode
 
 BACKOFF_START_S = 0.5
@@ -271,9 +270,7 @@ class BusWatch:
                 self._error(f"{service}/{stream}: {error}")
             return
         live = {} if self.sessions is None else self.sessions.sessions(service)
-        why = untrusted_sender(service, live, message.header)
-        if why is None and message.header.stamp_ns > time.time_ns() + FUTURE_TOLERANCE_NS:
-            why = ("future_stamp", "stamped ahead of the supervisor's clock")
+        why = input_problem(service, live, message.header, time.time_ns())
         if why is None and isinstance(message, TrialReport):
             why = report_problem(message)
         if why is not None:

@@ -50,7 +50,7 @@ from shared.messages import (
     encode,
 )
 from shared.pipeline.config import BusConfig, check_robot_name
-from shared.pipeline.node import NS, StreamKind
+from shared.pipeline.node import FUTURE_TOLERANCE_NS, NS, StreamKind
 
 KEY_ROOT = "vbt"
 ALIVE = "alive"  # the key segment of liveliness tokens (so no service may be called that)
@@ -787,6 +787,35 @@ def untrusted_sender(service: str, live: Mapping[str, int], header: Header) -> t
     if header.epoch != epoch:
         return "epoch", f"epoch {header.epoch} of {service!r}, whose session's is {epoch}"
     return None
+
+
+def input_problem(
+    service: str, live: Mapping[str, int], header: Header, now_ns: int
+) -> tuple[str, str] | None:
+    """Why an input said to be from ``service`` is refused (reason, text), or None: it comes from
+    the service's one live session, in its epoch, stamped at most FUTURE_TOLERANCE_NS ahead of
+    ``now_ns`` (the receiver's clock). What every executor's input and the supervisor check."""
+    why = untrusted_sender(service, live, header)
+    if why is None and header.stamp_ns > now_ns + FUTURE_TOLERANCE_NS:
+        why = "future_stamp", f"stamped {(header.stamp_ns - now_ns) / NS:.3g} s ahead of this clock"
+    return why
+
+
+class SequenceCheck:
+    """Per stream: the numbers of one sender's session must increase (a replay, or a message
+    overtaken by a later one, is refused). A new session or epoch starts afresh."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, tuple[str, int, int]] = {}  # stream -> (sender, epoch, seq)
+
+    def problem(self, stream: str, header: Header) -> tuple[str, str] | None:
+        last = self._last.get(stream)
+        if last is not None and last[:2] == (header.sender, header.epoch) and header.seq <= last[2]:
+            return "sequence", f"number {header.seq} after {last[2]}: a replay or out of order"
+        return None
+
+    def admit(self, stream: str, header: Header) -> None:
+        self._last[stream] = (header.sender, header.epoch, header.seq)
 
 
 class SessionWatcher:

@@ -44,7 +44,8 @@ Senders: every message published carries its session's Zenoh id and the service'
 start's time) in ``Header.sender`` / ``Header.epoch``, and the service declares the session token
 ``vbt/<robot>/alive/<service>/<zid>/<epoch>`` beside its liveliness token. An input is taken
 only from the live session of the service its source names (one session; two are refused as
-ambiguous), with a stamp at most ``FUTURE_TOLERANCE_NS`` ahead of this clock, and a payload
+ambiguous), with a stamp at most ``FUTURE_TOLERANCE_NS`` ahead of this clock, a sequence number
+above the last one taken from that session on that port (no replay), and a payload
 within the port's size cap (dropped before it is even copied): anything else is counted as
 rejected, by reason (``executor.rejected.<port>.<reason>``), and never reaches the node. A node
 that ``watches`` services is told their sessions (``on_sessions``).
@@ -88,6 +89,7 @@ from shared.bus import (
     Publisher,
     RawSample,
     RawSubscriber,
+    SequenceCheck,
     SessionWatcher,
     Subscriber,
     alive_key,
@@ -97,6 +99,7 @@ from shared.bus import (
     describe_session,
     exit_watchdog,
     health_key,
+    input_problem,
     install_log_sink,
     log,
     open_session,
@@ -106,7 +109,6 @@ from shared.bus import (
     robot_pattern,
     session_key,
     source_key,
-    untrusted_sender,
 )
 from shared.messages import (
     Header,
@@ -119,7 +121,7 @@ from shared.messages import (
     encode,
 )
 from shared.pipeline.config import BusConfig, check_robot_name
-from shared.pipeline.node import FUTURE_TOLERANCE_NS, NS, Emit, Node, handle_fault
+from shared.pipeline.node import NS, Emit, Node, handle_fault
 
 RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldest go
 # A recorder's loop wakes for a batch of samples, not for each (a wake-up per sample was a third of
@@ -240,6 +242,7 @@ class _Executor:
         self._session_token: zenoh.LivelinessToken | None = None
         self._sessions_seen = -1  # the session watcher's change count last told to the node
         self._rejections: Counter[str] = Counter()  # "port.reason"
+        self._sequences = SequenceCheck()
         self._delayed: list[tuple[int, int, Publisher[Message], Message]] = []  # (due, order, ...)
         self._order = 0
         self._graph_ready_done = False
@@ -562,7 +565,9 @@ class _Executor:
             self._rejections[f"{port.name}.{'oversize' if item.oversize else 'invalid'}"] += 1
             return
         now_ns = self.clock.now_ns()
-        why = self._untrusted(port, message.header, now_ns)
+        why = self._untrusted(port, message.header, now_ns) or self._sequences.problem(
+            port.name, message.header
+        )
         if why is not None:
             reason, detail = why
             self._rejections[f"{port.name}.{reason}"] += 1
@@ -574,6 +579,7 @@ class _Executor:
             if self._log.first(("untrusted", port.name, reason)):
                 log(text, LogLevel.WARNING)
             return
+        self._sequences.admit(port.name, message.header)
         self._call(f"on_input({port.name!r})", self.node.on_input, port.name, message, now_ns)
 
     def _untrusted(self, port: _Port, header: Header, now_ns: int) -> tuple[str, str] | None:
@@ -581,13 +587,7 @@ class _Executor:
         session of its source's service, in that session's epoch, and is not stamped ahead."""
         service = port.sender_service
         live = {} if self._sessions is None else self._sessions.sessions(service)
-        why = untrusted_sender(service, live, header)
-        if why is not None:
-            return why
-        if header.stamp_ns > now_ns + FUTURE_TOLERANCE_NS:
-            ahead = (header.stamp_ns - now_ns) / NS
-            return "future_stamp", f"stamped {ahead:.3g} s ahead of this clock"
-        return None
+        return input_problem(service, live, header, now_ns)
 
     def _call(self, where: str, handler: Callable[..., Any], *args: Any) -> None:
         try:
