@@ -5,10 +5,10 @@ Runs every drill it finds (or those named with ``--only``), each in its long var
 the drill's own figures, its name, the variant, its wall time and the machine it ran on. A drill
 that raises is reported as ``{"drill": name, "error": ...}`` and the runner exits 1.
 
-``--write`` puts the figures in docs/safety.md, between the markers ``<!-- drills:begin -->``
-and ``<!-- drills:end -->``, under a header naming the date, the commit, the CPU, the cores and
-the package versions (services/tools/provenance.py), so that the page's figures are always the
-ones the command measured.
+``--write`` puts each drill's figures in docs/safety.md, in its own marked section
+(``<!-- BEGIN drill-<name> -->``), under a header naming the date, the commit, the CPU, the cores
+and the package versions (services/tools/provenance.py), so that the page's figures are always
+the ones the command measured.
 
     nice -n 10 .venv/bin/python benchmarks/drills.py [--short] [--only contact_loss fuzz] [--write]
 """
@@ -18,8 +18,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import os
-import platform
 import sys
 import time
 import traceback
@@ -32,7 +30,6 @@ sys.path.insert(0, str(REPO))
 
 HERE = Path(__file__).resolve().parent
 DOC = REPO / "docs" / "safety.md"
-BEGIN, END = "<!-- drills:begin -->", "<!-- drills:end -->"
 
 Drill = Callable[[bool], dict]
 
@@ -56,19 +53,9 @@ def discover(directory: Path = HERE) -> dict[str, Drill]:
 
 
 def machine() -> dict[str, Any]:
-    """The machine's description for a JSON line (provenance's when it is there)."""
-    try:
-        from services.tools.provenance import machine_info
-    except ImportError:  # an older tree: the essentials by hand
-        cpu = platform.processor()
-        try:
-            for line in Path("/proc/cpuinfo").read_text().splitlines():
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-        except OSError:
-            pass
-        return {"cpu": cpu, "cores": os.cpu_count(), "load": os.getloadavg()[0]}
+    """The machine's description for a JSON line."""
+    from services.tools.provenance import machine_info
+
     return machine_info()
 
 
@@ -89,21 +76,14 @@ def run_one(name: str, run: Drill, long: bool) -> dict[str, Any]:
 
 
 def write_doc(lines: list[dict[str, Any]], command: str, doc: Path = DOC) -> None:
-    """The drills' figures into ``doc`` between the markers (appended with them if absent)."""
-    from services.tools.provenance import provenance_header
+    """Each drill's figures into ``doc``, in a section of its own (``drill-<name>``) under the
+    provenance header: a drill run alone replaces its own figures and no other drill's."""
+    from services.tools.provenance import write_section
 
-    body = [BEGIN, provenance_header(command), ""]
     for line in lines:
-        shown = {k: v for k, v in line.items() if k not in ("machine",)}
-        body.append(f"- **{line['drill']}**: `{json.dumps(shown, sort_keys=True)}`")
-    body.append(END)
-    text = doc.read_text(encoding="utf-8") if doc.exists() else "# Safety and security\n"
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        text = head + "\n".join(body) + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + "\n".join(body) + "\n"
-    doc.write_text(text, encoding="utf-8")
+        shown = {k: v for k, v in line.items() if k != "machine"}
+        body = f"```json\n{json.dumps(shown, sort_keys=True, indent=1)}\n```"
+        write_section(doc, f"drill-{line['drill']}", body, command)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,3 +30,15 @@ def test_no_run_is_an_error(tmp_path: Path) -> None:
         assert "drill_empty.py has no run" in str(error)
     else:
         raise AssertionError("a drill module without run() was accepted")
+
+
+def test_write_puts_each_drill_in_its_own_section(tmp_path: Path) -> None:
+    drills = load_benchmark("drills")
+    doc = tmp_path / "safety.md"
+    doc.write_text("# Safety and security\n\nText that stays.\n")
+    drills.write_doc([{"drill": "a", "n": 1, "machine": {}}, {"drill": "b", "n": 2}], "cmd --write", doc)
+    drills.write_doc([{"drill": "a", "n": 3}], "cmd --only a --write", doc)
+    text = doc.read_text()
+    assert "Text that stays." in text and text.count("<!-- BEGIN drill-a -->") == 1
+    assert '"n": 3' in text and '"n": 2' in text and '"n": 1' not in text
+    assert "`cmd --only a --write`" in text and "`cmd --write`" in text
