@@ -174,7 +174,10 @@ def foxglove_parses(schema: dict[str, Any], path: str = "$") -> None:
 
 def test_the_validator_refuses_what_a_schema_does_not_describe() -> None:
     schema = json_view_schema(FeatureEstimate)
-    good = {"header": {"stamp_ns": 1, "seq": 0, "frame_id": ""}, "initialized": False}
+    good = {
+        "header": {"stamp_ns": 1, "seq": 0, "frame_id": "", "sender": "", "epoch": 0},
+        "initialized": False,
+    }
     good |= {"x": [None] * 10, "P": [None] * 100, "missing_frames": 0}
     validate(good, schema)
     for bad in (
@@ -617,7 +620,13 @@ def test_the_fast_path_gives_the_same_views_and_leaves_the_rest_to_the_full_deco
     with pytest.raises(MessageError):
         views.convert("bridge/joint_state", JointState, msgpack.packb(bad_q), 0, 0)
     (filled, _) = views.convert("bridge/joint_state", JointState, msgpack.packb(no_seq), 0, 0)
-    assert json.loads(filled.data)["header"] == {"stamp_ns": 1, "seq": 0, "frame_id": ""}
+    assert json.loads(filled.data)["header"] == {
+        "stamp_ns": 1,
+        "seq": 0,
+        "frame_id": "",
+        "sender": "",
+        "epoch": 0,
+    }
 
 
 def test_views_are_written_by_orjson_and_what_it_refuses_by_the_standard_encoder() -> None:

@@ -295,6 +295,20 @@ def restamp(payload: bytes, offset_ns: int) -> bytes:
     return msgpack.packb(data, use_bin_type=True)
 
 
+def resign(payload: bytes, sender: str, epoch: int, seq: int) -> bytes:
+    """The payload with its header naming the replay's session as its sender (``sender``,
+    ``epoch``) and numbered ``seq``: the services that take the stream trust the replay as they
+    would the recorded service (a recording's own senders are sessions long gone, refused)."""
+    try:
+        data = msgpack.unpackb(payload, raw=False)
+    except Exception:
+        return payload
+    if not isinstance(data, dict) or not isinstance(data.get("header"), dict):
+        return payload
+    data["header"].update(sender=sender, epoch=epoch, seq=seq)
+    return msgpack.packb(data, use_bin_type=True)
+
+
 def _is_int(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
@@ -355,7 +369,14 @@ def replay_live(
     BusError when the bus cannot be joined."""
     import zenoh
 
-    from shared.bus import STREAM_QOS, alive_services, describe_session, open_session, parse_data_key
+    from shared.bus import (
+        STREAM_QOS,
+        alive_services,
+        describe_session,
+        open_session,
+        parse_data_key,
+        session_key,
+    )
     from shared.pipeline.node import StreamKind
 
     say = say or (lambda text: print(text, file=sys.stderr, flush=True))
@@ -402,7 +423,23 @@ def replay_live(
             say(f"not bus traffic, left out: {', '.join(info.skipped_topics)}")
         if doubled:
             keys_text = ", ".join(doubled)
-            say(f"warning: services alive on the bus publish {keys_text} too (--keys leaves out keys)")
+            say(
+                f"warning: services alive on the bus publish {keys_text} too (--keys leaves out keys); "
+                "their subscribers take neither while both are there"
+            )
+        # The replay stands in for each recorded service that is not alive: its session token,
+        # and its session named in the headers of what it plays (see resign).
+        sender, epoch = str(session.zid()), time.time_ns()
+        standing_in = sorted(
+            {p[1] for k in out_keys.values() if (p := parse_data_key(k)) and p[1] not in live}
+        )
+        tokens = [
+            session.liveliness().declare_token(session_key(robot, service, sender, epoch))
+            for service in standing_in
+        ]
+        signer = _Signer(
+            sender, epoch, {t for t, k in out_keys.items() if parse_data_key(k)[1] in standing_in}
+        )
         say(
             f"replaying {sum(info.counts[t] for t in out_keys)} messages on {len(out_keys)} keys "
             f"({info.span_s:.2f} s recorded) as robot {robot!r}, "
@@ -414,19 +451,35 @@ def replay_live(
             while not stopped.is_set():
                 # Closed at once when stopped early: the file is not held open until collected.
                 with contextlib.closing(messages(list(out_keys))) as recorded:
-                    _replay_pass(recorded, publishers, rate, shift_stamps, stats, stopped)
+                    _replay_pass(recorded, publishers, rate, shift_stamps, stats, stopped, signer)
                 stats.passes += 1
                 if not loop:
                     break
         finally:
             stats.elapsed_s = time.monotonic() - start
             stats.interrupted = stopped.is_set()
-            for publisher in publishers.values():
+            for closable in [*publishers.values(), *tokens]:
                 try:
-                    publisher.undeclare()
+                    closable.undeclare()
                 except zenoh.ZError:
                     pass  # closing the session ends it anyway
     return stats
+
+
+@dataclass
+class _Signer:
+    """Signs the topics the replay stands in for, numbering each on across passes."""
+
+    sender: str
+    epoch: int
+    topics: set[str]
+    seq: Counter[str] = field(default_factory=Counter)
+
+    def __call__(self, topic: str, payload: bytes) -> bytes:
+        if topic not in self.topics:
+            return payload
+        self.seq[topic] += 1
+        return resign(payload, self.sender, self.epoch, self.seq[topic])
 
 
 def _replay_pass(
@@ -436,6 +489,7 @@ def _replay_pass(
     shift_stamps: bool,
     stats: ReplayStats,
     stopped: threading.Event,
+    signer: _Signer | None = None,
 ) -> None:
     start = time.monotonic()
     first_log: int | None = None
@@ -453,6 +507,8 @@ def _replay_pass(
             if remaining > 0 and stopped.wait(remaining):
                 return
         payload = restamp(message.data, offset) if shift_stamps else message.data
+        if signer is not None:
+            payload = signer(message.topic, payload)
         publishers[message.topic].put(payload)
         if due is not None:
             stats.lateness_s.append(time.monotonic() - due)
