@@ -83,7 +83,12 @@ def test_over_zenoh_a_bridge_bug_latches_the_same_stop(
     controller = Impersonation(tool, robot, "controller")
     alive = tool.liveliness().declare_token(alive_key(robot, "controller"))  # so that it binds at ready
     with running([bridge], robot, bus, ["bridge", "controller"], tool=tool):
-        assert wait_until(lambda: (query_health(tool, robot, "bridge") or bridge).details.get("bound"), 5.0)
+
+        def bound() -> bool:
+            h = query_health(tool, robot, "bridge", timeout_s=2.0)
+            return h is not None and h.details.get("bound") is not None
+
+        assert wait_until(bound, 5.0)
 
         def latched() -> bool:
             # Fresh commands until one is taken (on a loaded machine one may come too late).
