@@ -76,6 +76,9 @@ Precision = Literal["fp32", "bf16"]
 MemoryLayout = Literal["channels_last", "contiguous"]  # NHWC or NCHW tensors in memory
 Device = str  # "cpu", "cuda", "cuda:N", or "auto" (CUDA when torch sees one, else the CPU)
 Weighting = Literal["probability", "per_length"]
+# "auto": ONNX Runtime on the CPU when it is installed (the faster, see shared/perception/nnalf_onnx.py),
+# torch on CUDA or without it
+Backend = Literal["auto", "torch", "onnxruntime"]
 MIN_MASS_SHARE = 0.25  # a region with less of the largest one's probability mass is not a candidate
 # [sensor px] segmented pieces at most this far apart count as one region: the crest band of a
 # sharp corner breaks at its vertex (chosen on the rendered validation split, see the weights' README)
@@ -550,6 +553,8 @@ class Segmenter:
     input tensors go and the trace is made; the probabilities come back to the CPU.
     """
 
+    backend = "torch"
+
     def __init__(
         self,
         model: UNetPlusPlus,
@@ -611,7 +616,7 @@ class NnalfExtractor:
     name: ClassVar[str] = "nnalf"
     input_kind: ClassVar[str] = "rgb"
 
-    segmenter: Segmenter
+    segmenter: Segmenter  # or shared.perception.nnalf_onnx.OnnxSegmenter: the same interface
     threshold: float = 0.5
     min_area_px: float = 150.0  # [sensor px] a smaller segmented region is no contact
     weighting: Weighting = "per_length"
@@ -656,6 +661,23 @@ class NnalfExtractor:
         return None if line is None else line_to_features(line, depth_m, model)
 
 
+def resolve_backend(backend: Backend, device: torch.device) -> str:
+    """"torch" or "onnxruntime" for ``backend`` on ``device``; ValueError for an impossible pair."""
+    if backend not in ("auto", "torch", "onnxruntime"):
+        raise ValueError(f"backend must be 'auto', 'torch' or 'onnxruntime', got {backend!r}")
+    if backend == "onnxruntime" and device.type != "cpu":
+        raise ValueError(f"the onnxruntime backend runs on the CPU, not on {device}: use backend 'torch'")
+    if backend != "auto":
+        return backend
+    if device.type != "cpu":
+        return "torch"
+    try:
+        import onnxruntime  # noqa: F401 (only whether it is there)
+    except ImportError:
+        return "torch"
+    return "onnxruntime"
+
+
 def make_nnalf_extractor(
     weights: str | Path | None = None,
     mode: InferenceMode = "trace",
@@ -663,23 +685,36 @@ def make_nnalf_extractor(
     threshold: float = 0.5,
     min_area_px: float = 150.0,
     weighting: Weighting = "per_length",
-    precision: Precision = "fp32",
+    precision: Precision | Literal["int8"] = "fp32",
     layout: MemoryLayout = "channels_last",
     device: Device = "cpu",
     join_gap_px: float = JOIN_GAP_PX,
+    backend: Backend = "auto",
 ) -> NnalfExtractor:
     """The registry's factory: the shipped checkpoint (or ``weights``) as an extractor.
 
-    ``threads``: if given, ``torch.set_num_threads`` (a process-wide setting, so only on request).
-    The defaults are the measured choices (see the weights' README): traced fp32 in channels_last
-    memory, per-length weights, on the CPU (``device``: see :func:`resolve_device`).
+    ``threads``: if given, ``torch.set_num_threads`` (a process-wide setting, so only on request)
+    and ONNX Runtime's session threads. ``backend`` (:func:`resolve_backend`): ONNX Runtime
+    (``precision`` "fp32" or "int8"; ``mode`` and ``layout`` are torch's) or the torch reference
+    (traced fp32 in channels_last memory by default, see the weights' README). Per-length weights;
+    ``device``: see :func:`resolve_device`.
     """
     target = resolve_device(device)  # before loading anything: a bad device is a config error
+    chosen = resolve_backend(backend, target)
     if threads is not None:
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
         torch.set_num_threads(int(threads))
-    model = load_segmenter(DEFAULT_WEIGHTS if weights is None else weights)
-    return NnalfExtractor(
-        Segmenter(model, mode, precision, layout, str(target)), threshold, min_area_px, weighting, join_gap_px
-    )
+    path = DEFAULT_WEIGHTS if weights is None else weights
+    segmenter: Any
+    if chosen == "onnxruntime":
+        if precision not in ("fp32", "int8"):
+            raise ValueError(f"precision {precision!r} is torch's: ONNX Runtime runs 'fp32' or 'int8'")
+        from shared.perception.nnalf_onnx import OnnxSegmenter
+
+        segmenter = OnnxSegmenter(path, precision, threads)  # type: ignore[arg-type]
+    else:
+        if precision == "int8":
+            raise ValueError("precision 'int8' is ONNX Runtime's: use backend 'onnxruntime'")
+        segmenter = Segmenter(load_segmenter(path), mode, precision, layout, str(target))
+    return NnalfExtractor(segmenter, threshold, min_area_px, weighting, join_gap_px)

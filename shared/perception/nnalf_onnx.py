@@ -1,0 +1,261 @@
+"""NNaLF's network on ONNX Runtime: the same segmenter interface as the torch reference.
+
+:class:`OnnxSegmenter` has :class:`~shared.perception.nnalf.Segmenter`'s ``probabilities(rgb)``,
+``config`` and ``device``: the frame is area-resized to the input size exactly as for torch, the
+network (its fixed input normalisation included) runs on ONNX Runtime's CPU provider, and the
+logits become probabilities in numpy. Torch stays the reference (training, checkpoints, CUDA):
+the ONNX model is an export of a torch checkpoint, and ``tests/test_nnalf_onnx.py`` holds its
+probabilities to torch's.
+
+Where the model comes from (nothing is downloaded): a ``<checkpoint>.onnx`` beside the checkpoint
+(the shipped weights carry one) when its metadata names the checkpoint's SHA-256 and this module's
+:data:`EXPORT_VERSION`; otherwise an export made at first use and cached in :func:`cache_dir`
+under that digest (a changed checkpoint gets a new file, a stale one is never used).
+``precision="int8"``: the fp32 model statically quantized (QDQ, per-channel int8 weights, uint8
+activations, calibrated on rendered frames of :data:`CALIBRATION_SEED`), likewise cached; the
+input normalisation stays fp32 (a log ratio of a few percent does not survive 8 bits).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from shared.perception.nnalf import NnalfConfig, UNetPlusPlus, load_checkpoint, load_segmenter, resize_rgb
+
+OnnxPrecision = Literal["fp32", "int8"]
+EXPORT_VERSION = 1  # bump when the export (opset, names, graph) changes: cached files are then redone
+OPSET = 17
+INPUT_NAME = "rgb"  # (1, 3, h, w) float32 RGB in 8-bit levels, NCHW
+OUTPUT_NAME = "logits"  # (1, 1, h, w) float32
+CALIBRATION_SEED = 424242  # rendered frames for int8 calibration: a seed no dataset command uses
+CALIBRATION_FRAMES = 48
+_DIGEST_KEY = "vbt_checkpoint_sha256"
+_VERSION_KEY = "vbt_export_version"
+
+
+def cache_dir() -> Path:
+    """Where exports are cached: ``$VBT_CACHE_DIR``, else ``$XDG_CACHE_HOME/vbt-mpc``, else
+    ``~/.cache/vbt-mpc`` (a subfolder ``onnx``)."""
+    root = os.environ.get("VBT_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache"), "vbt-mpc"
+    )
+    return Path(root) / "onnx"
+
+
+def file_digest(path: str | Path) -> str:
+    """The SHA-256 of a file, hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _metadata(path: Path) -> dict[str, str]:
+    import onnx
+
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception:  # an unreadable or truncated file is as good as none: it is redone
+        return {}
+    return {p.key: p.value for p in model.metadata_props}
+
+
+def _matches(path: Path, digest: str) -> bool:
+    meta = _metadata(path) if path.is_file() else {}
+    return meta.get(_DIGEST_KEY) == digest and meta.get(_VERSION_KEY) == str(EXPORT_VERSION)
+
+
+def _atomic_write(data: bytes, target: Path) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would keep a shared cache to its first user
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def export_onnx(model: UNetPlusPlus, target: str | Path, digest: str) -> Path:
+    """Export ``model`` (eval mode, batch 1, its input size) to ``target`` with the checkpoint's
+    ``digest`` and :data:`EXPORT_VERSION` in the metadata. Batch norms are folded into the convolutions."""
+    import io
+
+    import onnx
+    import torch
+
+    w, h = model.config.input_size
+    example = torch.zeros(1, 3, h, w)
+    buffer = io.BytesIO()
+    with warnings.catch_warnings(), torch.no_grad():
+        # The TorchScript-based exporter: the graph is the same as the dynamo one's and ORT runs
+        # both equally fast, but it takes 3 s where the other takes 14 s and needs onnxscript.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            model.eval(),
+            (example,),
+            buffer,
+            dynamo=False,
+            input_names=[INPUT_NAME],
+            output_names=[OUTPUT_NAME],
+            opset_version=OPSET,
+            do_constant_folding=True,
+        )
+    proto = onnx.load_from_string(buffer.getvalue())
+    for key, value in ((_DIGEST_KEY, digest), (_VERSION_KEY, str(EXPORT_VERSION))):
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    out = Path(target)
+    _atomic_write(proto.SerializeToString(), out)
+    return out
+
+
+def _calibration_inputs(config: NnalfConfig, n: int) -> list[np.ndarray]:
+    """Rendered frames (the training distribution, wide domain) at the network's input, NCHW float32."""
+    from shared.perception.dataset import make_sample
+    from shared.tactile_model import TactileModel
+
+    model = TactileModel()
+    out = []
+    for i in range(n):
+        rgb = make_sample(CALIBRATION_SEED, i, "train", model, "wide").rgb
+        out.append(resize_rgb(rgb, config.input_size).transpose(2, 0, 1)[None].astype(np.float32))
+    return out
+
+
+def quantize_int8(
+    fp32_path: Path, target: Path, config: NnalfConfig, digest: str, frames: int | None = None
+) -> Path:
+    """Static int8 quantization of an exported model (see the module docstring), calibrated on
+    ``frames`` rendered frames (None: :data:`CALIBRATION_FRAMES`)."""
+    import onnx
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    class Frames(CalibrationDataReader):
+        def __init__(self, xs: list[np.ndarray]) -> None:
+            self._it: Iterator[np.ndarray] = iter(xs)
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            x = next(self._it, None)
+            return None if x is None else {INPUT_NAME: x}
+
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(fp32_path), str(pre))
+        graph = onnx.load(str(pre)).graph
+        # The input normalisation: every node before the first convolution whose weights are learnt.
+        first_learnt = next(
+            i for i, n in enumerate(graph.node) if n.op_type == "Conv" and "encoder" in "".join(n.input)
+        )
+        keep_fp32 = [n.name for n in graph.node[:first_learnt]]
+        out = Path(tmp) / "int8.onnx"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            quantize_static(
+                str(pre),
+                str(out),
+                Frames(_calibration_inputs(config, frames or CALIBRATION_FRAMES)),
+                quant_format=QuantFormat.QDQ,
+                per_channel=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                nodes_to_exclude=keep_fp32,
+            )
+        proto = onnx.load(str(out))
+        del proto.metadata_props[:]
+        for key, value in ((_DIGEST_KEY, digest), (_VERSION_KEY, str(EXPORT_VERSION))):
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = key, value
+        _atomic_write(proto.SerializeToString(), target)
+    return target
+
+
+def onnx_model_path(weights: str | Path, precision: OnnxPrecision = "fp32") -> Path:
+    """The ONNX model of checkpoint ``weights`` at ``precision``: the one shipped beside it when it
+    is of this checkpoint, else the cached one, exported (and quantized) now if need be."""
+    if precision not in ("fp32", "int8"):
+        raise ValueError(f"precision must be 'fp32' or 'int8' for ONNX Runtime, got {precision!r}")
+    ckpt = Path(weights)
+    load_checkpoint(ckpt)  # a clear error for a missing or foreign file, before any export
+    digest = file_digest(ckpt)
+    suffix = "" if precision == "fp32" else "-int8"
+    beside = ckpt.with_name(f"{ckpt.stem}{suffix}.onnx")
+    if _matches(beside, digest):
+        return beside
+    cached = cache_dir() / f"nnalf-{digest[:16]}-v{EXPORT_VERSION}{suffix}.onnx"  # the digest names it
+    if _matches(cached, digest):
+        return cached
+    if precision == "fp32":
+        return export_onnx(load_segmenter(ckpt), cached, digest)
+    fp32 = onnx_model_path(ckpt, "fp32")
+    return quantize_int8(fp32, cached, NnalfConfig.from_json(load_checkpoint(ckpt)["config"]), digest)
+
+
+class OnnxSegmenter:
+    """:class:`~shared.perception.nnalf.Segmenter`'s interface on ONNX Runtime (CPU).
+
+    ``threads``: ONNX Runtime's intra-op threads for this session (None: its default, one per
+    physical core); one inter-op thread, operators run in sequence.
+    """
+
+    backend = "onnxruntime"
+
+    def __init__(
+        self,
+        weights: str | Path,
+        precision: OnnxPrecision = "fp32",
+        threads: int | None = None,
+    ) -> None:
+        try:
+            import onnxruntime as ort
+        except ImportError as error:
+            raise ValueError(f"the onnxruntime backend needs the onnxruntime package: {error}") from None
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.config = NnalfConfig.from_json(load_checkpoint(weights)["config"])
+        self.precision = precision
+        self.path = onnx_model_path(weights, precision)
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.inter_op_num_threads = 1
+        if threads is not None:
+            options.intra_op_num_threads = int(threads)
+        self._session: Any = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+        w, h = self.config.input_size
+        shape = tuple(self._session.get_inputs()[0].shape)
+        if shape != (1, 3, h, w):
+            raise ValueError(f"{self.path}: input shape {shape}, the checkpoint's is {(1, 3, h, w)}")
+        self._input = np.empty((1, 3, h, w), np.float32)
+        for _ in range(2):  # the first runs allocate the arena
+            self._session.run([OUTPUT_NAME], {INPUT_NAME: self._input})
+
+    @property
+    def device(self) -> Any:
+        import torch
+
+        return torch.device("cpu")
+
+    def probabilities(self, rgb: np.ndarray) -> np.ndarray:
+        """Contact probabilities (h, w) float32 at the input size of one RGB frame."""
+        small = resize_rgb(rgb, self.config.input_size)
+        np.copyto(self._input[0], small.transpose(2, 0, 1), casting="unsafe")
+        logits = self._session.run([OUTPUT_NAME], {INPUT_NAME: self._input})[0][0, 0]
+        return (0.5 + 0.5 * np.tanh(0.5 * logits)).astype(np.float32)  # the logistic, without overflow

@@ -1,0 +1,133 @@
+"""NNaLF on ONNX Runtime (shared/perception/nnalf_onnx.py) against the torch reference.
+
+The exported network must give torch's probabilities (to float32 rounding) and so the same line;
+the int8 model the same line to within a small tolerance; exports are cached by the checkpoint's
+digest and a stale file is never used.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from shared.perception import nnalf_onnx
+from shared.perception.dataset import make_sample
+from shared.perception.lines import orientation_error_rad
+from shared.perception.nnalf import (
+    DEFAULT_WEIGHTS,
+    Segmenter,
+    load_segmenter,
+    make_nnalf_extractor,
+    resolve_backend,
+)
+from shared.tactile_model import TactileModel
+
+pytest.importorskip("onnxruntime")
+
+REAL_DIR = Path(__file__).parent / "data" / "gelsight-mini-real"
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """A cache of this module's own, so that the export and the quantization are made here."""
+    root = tmp_path_factory.mktemp("vbt-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("VBT_CACHE_DIR", str(root))
+        mp.setattr(nnalf_onnx, "CALIBRATION_FRAMES", 12)  # enough to calibrate, fewer to render
+        yield root
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[np.ndarray]:
+    """Rendered frames of Table I's test distribution and the five real Mini frames."""
+    import cv2
+
+    model = TactileModel()
+    out = [make_sample(31337, i, "test", model).rgb for i in range(8)]
+    for path in sorted(REAL_DIR.glob("edge_*.png")):
+        out.append(np.ascontiguousarray(cv2.imread(str(path), cv2.IMREAD_COLOR)[..., ::-1]))
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference() -> Segmenter:
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield Segmenter(load_segmenter(DEFAULT_WEIGHTS))
+    torch.set_num_threads(previous)
+
+
+def test_onnxruntime_gives_torchs_probabilities_and_lines(
+    cache: Path, frames: list[np.ndarray], reference: Segmenter
+) -> None:
+    ort_ex = make_nnalf_extractor(backend="onnxruntime", threads=1)
+    assert ort_ex.segmenter.backend == "onnxruntime"
+    assert ort_ex.segmenter.path.parent == cache / "onnx"
+    torch_ex = make_nnalf_extractor(backend="torch")
+    contacts = 0
+    for rgb in frames:
+        p_torch, p_ort = reference.probabilities(rgb), ort_ex.segment(rgb)
+        assert p_ort.dtype == np.float32 and p_ort.shape == p_torch.shape
+        np.testing.assert_allclose(p_ort, p_torch, atol=1e-4)
+        a, b = torch_ex.extract_rgb(rgb), ort_ex.extract_rgb(rgb)
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            contacts += 1
+            assert orientation_error_rad(a, b) < 1e-4
+            assert np.abs(a.center_px - b.center_px).max() < 1e-2
+    assert contacts >= 8  # the real frames and most rendered ones have a contour
+
+
+def test_int8_model_finds_the_same_lines(cache: Path, frames: list[np.ndarray]) -> None:
+    int8 = make_nnalf_extractor(backend="onnxruntime", precision="int8", threads=1)
+    assert int8.segmenter.path.name.endswith("-int8.onnx")
+    fp32 = make_nnalf_extractor(backend="onnxruntime", threads=1)
+    for rgb in frames:
+        a, b = fp32.extract_rgb(rgb), int8.extract_rgb(rgb)
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            assert orientation_error_rad(a, b) < 0.03
+            assert a.distance_px(b.center_px[None])[0] < 2.0
+
+
+def test_exports_are_cached_by_digest_and_stale_ones_redone(cache: Path, tmp_path: Path) -> None:
+    first = nnalf_onnx.onnx_model_path(DEFAULT_WEIGHTS)
+    stamp = first.stat().st_mtime_ns
+    assert nnalf_onnx.onnx_model_path(DEFAULT_WEIGHTS) == first and first.stat().st_mtime_ns == stamp
+    # A checkpoint elsewhere with a file beside it that names another checkpoint: not used.
+    ckpt = tmp_path / "mine.pt"
+    ckpt.write_bytes(DEFAULT_WEIGHTS.read_bytes())
+    stale = tmp_path / "mine.onnx"
+    stale.write_bytes(first.read_bytes().replace(nnalf_onnx.file_digest(DEFAULT_WEIGHTS).encode(), b"0" * 64))
+    assert nnalf_onnx.onnx_model_path(ckpt) == first  # same bytes, same digest: the cached export
+    # One beside it that is of this checkpoint is used as it is.
+    stale.write_bytes(first.read_bytes())
+    assert nnalf_onnx.onnx_model_path(ckpt) == stale
+    # A corrupt cached file is redone.
+    first.write_bytes(b"not onnx")
+    assert nnalf_onnx.onnx_model_path(DEFAULT_WEIGHTS) == first and first.stat().st_size > 1e6
+
+
+def test_backend_choices_and_errors(tmp_path: Path) -> None:
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert resolve_backend("auto", cpu) == "onnxruntime"
+    assert resolve_backend("auto", cuda) == "torch"
+    assert resolve_backend("torch", cpu) == "torch"
+    with pytest.raises(ValueError, match="CPU"):
+        resolve_backend("onnxruntime", cuda)
+    with pytest.raises(ValueError, match="backend"):
+        resolve_backend("tensorrt", cpu)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="int8"):
+        make_nnalf_extractor(backend="torch", precision="int8")
+    with pytest.raises(ValueError, match="bf16"):
+        make_nnalf_extractor(backend="onnxruntime", precision="bf16")
+    with pytest.raises(ValueError, match="checkpoint"):
+        make_nnalf_extractor(backend="onnxruntime", weights=tmp_path / "none.pt")
+    with pytest.raises(ValueError, match="threads"):
+        nnalf_onnx.OnnxSegmenter(DEFAULT_WEIGHTS, threads=0)
+    assert math.isfinite(nnalf_onnx.EXPORT_VERSION)
