@@ -17,7 +17,11 @@ as the background (which contact-free image the sensor saw is not knowable here)
 answer says so.
 
 A frame of the wrong size, or an extractor that fails, gives no measurement and an error in the
-health answer; the service keeps running. Torch is imported only for NNaLF.
+health answer; the service keeps running. Torch is imported only for NNaLF. A frame goes through
+``shared/perception/frame_measure.py``, the code path of ``vbt extract`` too: the same frame and
+background give the same contact and features through both. The health answer counts each frame
+without a measurement in contact by its reason (``no_measurement_<reason>``: "no_contour",
+"no_tactile_points" a line without the tactile points, "wrong_size", "extractor_failed").
 
 Input: ``frame`` (TactileFrame, sensor/frame; queue 1, newest only). Output: ``measurement``
 (ContourMeasurement).
@@ -38,9 +42,9 @@ from pydantic import Field, model_validator
 import shared.perception
 from shared.estimator import EKFConfig
 from shared.messages import ContourMeasurement, Header, ServiceState, TactileFrame
-from shared.perception.depth_from_rgb import ColourGradientModel, depth_from_rgb
-from shared.perception.extractors import Extractor, make_extractor, normalise_depth
-from shared.perception.lines import features_with_corner, line_to_features
+from shared.perception.depth_from_rgb import ColourGradientModel
+from shared.perception.extractors import Extractor, make_extractor
+from shared.perception.frame_measure import REASONS, frame_depth, measure_frame
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output
 from shared.tactile_model import TactileModel
@@ -48,6 +52,8 @@ from shared.tactile_model import TactileModel
 COLOUR_MODEL_PATH = Path(shared.perception.__file__).parent / "data" / "colour_to_gradient.npz"
 Method = Literal["nnalf", "ealf", "eaef", "caef"]
 Features = tuple[np.ndarray, np.ndarray, np.ndarray]
+# The health answer's no_measurement_<reason> counters: frame_measure.REASONS' and the service's own.
+NO_MEASUREMENT_REASONS = (*REASONS, "wrong_size", "extractor_failed")
 
 if TYPE_CHECKING:
     from services.graph import GraphConfig
@@ -56,6 +62,10 @@ if TYPE_CHECKING:
 class SegmenterConfig(NodeConfig):
     method: Method = "nnalf"
     device: Literal["auto", "cpu", "cuda"] = "auto"  # NNaLF's; auto: CUDA when torch sees one
+    # NNaLF's inference: auto = ONNX Runtime on the CPU (shared/perception/nnalf_onnx.py), torch on CUDA;
+    # precision "int8" is ONNX Runtime's quantized network
+    backend: Literal["auto", "torch", "onnxruntime"] = "auto"
+    precision: Literal["fp32", "int8"] = "fp32"
     threads: int | None = Field(None, ge=1, le=256)  # torch's (NNaLF) and OpenCV's threads; None: as they are
     weights: str | None = None  # an NNaLF checkpoint (None: the shipped one)
     background: str | None = None  # a no-contact PNG, for depth from RGB when frames carry no depth
@@ -71,6 +81,8 @@ class SegmenterConfig(NodeConfig):
     def _nnalf_only(self) -> SegmenterConfig:
         if self.method != "nnalf" and self.weights is not None:
             raise ValueError(f"segmenter.weights are NNaLF's, but method = {self.method!r}")
+        if self.method != "nnalf" and (self.backend != "auto" or self.precision != "fp32"):
+            raise ValueError(f"segmenter.backend and precision are NNaLF's, but method = {self.method!r}")
         if self.method != "nnalf" and self.device == "cuda":
             raise ValueError(f"device 'cuda' is NNaLF's; the classical {self.method!r} runs on the CPU")
         return self
@@ -115,6 +127,8 @@ class SegmenterNode(Node):
         self.contacts = 0
         self.rejected = 0
         self.failures = 0
+        # Frames without a measurement in contact, by reason (NO_MEASUREMENT_REASONS).
+        self.no_measurement: dict[str, int] = {}
         self.last_failed = False
         self.processing_time_s: float | None = None
 
@@ -140,6 +154,7 @@ class SegmenterNode(Node):
         self.last_failed = True
         if (w, h) != (k.width, k.height):
             self.rejected += 1
+            self._count("wrong_size")
             self.report_error(
                 f"frame {frame.header.seq} is {w} x {h} px, not the sensor's {k.width} x {k.height}"
             )
@@ -147,44 +162,38 @@ class SegmenterNode(Node):
         start = time.perf_counter()
         try:
             depth = self._depth(frame)
-            found = self._features(frame.rgb, depth)
-            corner, found, extrapolated = self._corner(depth, found)
+            result = measure_frame(frame.rgb, depth, self.extractor, self.model, self.config.corners)
             elapsed = time.perf_counter() - start
-            measurement = self._measurement(frame.header, found, elapsed, corner, extrapolated)
+            measurement = self._measurement(
+                frame.header, result.features, elapsed, result.corner, result.extrapolated
+            )
         except Exception as error:  # any extractor failure: this frame has no measurement, the next may
             self.failures += 1
+            self._count("extractor_failed")
             problem = f"{type(error).__name__}: {error}"
             self.report_error(f"frame {frame.header.seq}: {self.config.method} failed: {problem}")
             return []
         self.last_failed = False
+        if result.reason is not None:
+            self._count(result.reason)
         self.processing_time_s = elapsed
         self.measurements += 1
         self.contacts += int(measurement.contact)
         return [Emit("measurement", measurement)]
 
+    def _count(self, reason: str) -> None:
+        self.no_measurement[reason] = self.no_measurement.get(reason, 0) + 1
+
     def _depth(self, frame: TactileFrame) -> np.ndarray:
-        if frame.depth_m is not None:
-            return frame.depth_m
-        if self.background is None:
+        if frame.depth_m is None and self.background is None:
             self.background = np.array(frame.rgb)
             name = frame.source or f"seq {frame.header.seq}"
             self.background_source = f"the first frame ({name}), assumed without contact"
-        return depth_from_rgb(frame.rgb, self.background, self.colour_model, self.model.intrinsics)
+        return frame_depth(frame.rgb, frame.depth_m, self.background, self.colour_model, self.model)
 
     def _features(self, rgb: np.ndarray, depth_m: np.ndarray) -> Features | None:
-        if self.on_rgb:
-            return self.extractor.features(rgb, depth_m, self.model)  # type: ignore[attr-defined]
-        line = self.extractor.extract(normalise_depth(depth_m, self.model.intrinsics.z_rest))
-        return None if line is None else line_to_features(line, depth_m, self.model)
-
-    def _corner(
-        self, depth_m: np.ndarray, found: Features | None
-    ) -> tuple[np.ndarray | None, Features | None, bool]:
-        """The corner in view and the features at it (``features_with_corner``); the extractor's
-        alone with ``corners = false``."""
-        if not self.config.corners:
-            return None, found, False
-        return features_with_corner(depth_m, found, self.model)
+        """The extractor's features alone (no corner), as the warm-up runs them."""
+        return measure_frame(rgb, depth_m, self.extractor, self.model, corners=False).features
 
     def _measurement(
         self,
@@ -230,6 +239,7 @@ class SegmenterNode(Node):
             "contacts": self.contacts,
             "rejected": self.rejected,
             "failures": self.failures,
+            **{f"no_measurement_{k}": self.no_measurement.get(k, 0) for k in NO_MEASUREMENT_REASONS},
             "processing_ms": None
             if self.processing_time_s is None
             else round(1e3 * self.processing_time_s, 2),
@@ -262,7 +272,13 @@ def build_segmenter(config: SegmenterConfig, model: TactileModel) -> SegmenterNo
         from shared.perception.nnalf import make_nnalf_extractor  # torch only for NNaLF
 
         try:
-            nnalf = make_nnalf_extractor(weights=config.weights, threads=config.threads, device=config.device)
+            nnalf = make_nnalf_extractor(
+                weights=config.weights,
+                threads=config.threads,
+                device=config.device,
+                backend=config.backend,
+                precision=config.precision,
+            )
         except ValueError:
             raise
         except Exception as error:  # torch's loaders raise many types for a file that is no checkpoint
@@ -273,6 +289,8 @@ def build_segmenter(config: SegmenterConfig, model: TactileModel) -> SegmenterNo
             ) from None
         extractor: Extractor = nnalf
         device = str(nnalf.segmenter.device)
+        if nnalf.segmenter.backend != "torch":
+            device += f" ({nnalf.segmenter.backend}, {config.precision})"
     else:
         extractor = make_extractor(config.method)
     background = None if config.background is None else load_background(config.background, model)

@@ -96,7 +96,8 @@ def test_extract_json_on_rendered_and_real_frames(
     truth = read_sample(dataset, sid)["line"]
     assert run(["extract", "--method", "ealf", "--json", "--overlay", str(tmp_path), str(rendered)]) == 0
     (result,) = json.loads(capsys.readouterr().out)
-    assert set(result) == {"file", "contact", "center_px", "angle_rad", "s1", "s2", "xi", "time_ms"}
+    keys = {"file", "contact", "center_px", "angle_rad", "s1", "s2", "xi", "time_ms"}
+    assert set(result) == keys | {"measurement", "reason", "corner"}
     assert result["contact"] is True and result["file"] == str(rendered)
     line = ContourLine(result["center_px"], result["angle_rad"])
     if read_sample(dataset, sid)["contour_px"].shape[0] > 100 and truth is not None:

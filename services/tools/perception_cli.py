@@ -17,7 +17,11 @@ own estimate (:func:`estimate_background`: a robust degree-4 polynomial fit of e
 contact's pixels rejected as outliers: the background of a Mini is smooth, its vignetting a low
 order surface). NNaLF (``make_extractor("nnalf")``, an extractor whose ``input_kind`` is "rgb")
 takes the RGB image itself; the depth is still reconstructed for the tactile points' Z. The
-tactile points and features come from ``line_to_features``. ``time_ms`` covers the whole chain
+tactile points and features come from ``line_to_features``, at a corner from its edges (unless
+``--no-corners``): the segmenter service's code path (``shared/perception/frame_measure.py``), so
+that a frame and its background give the same answer here and through the pipeline.
+``measurement`` says whether the segmenter would publish a measurement in contact, ``reason`` why
+not (``frame_measure.REASONS``), ``corner`` the corner in view. ``time_ms`` covers the whole chain
 after reading the file (background estimate, depth, extraction, features).
 
 Table I (``eval-extractors``). Classical methods get the ``depth`` label normalised
@@ -58,12 +62,12 @@ from tqdm import tqdm
 import shared.perception
 from services.tools.dataset_io import DatasetReader, sample_id, write_index, write_sample
 from shared.perception.dataset import DOMAINS, SPLITS, make_sample
-from shared.perception.depth_from_rgb import ColourGradientModel, depth_from_rgb, fit_colour_to_gradient
+from shared.perception.depth_from_rgb import ColourGradientModel, fit_colour_to_gradient
 from shared.perception.extractors import Extractor, make_extractor, normalise_depth
+from shared.perception.frame_measure import REASONS, frame_depth, measure_frame
 from shared.perception.lines import (
     ContourLine,
     crest_discrepancy,
-    line_to_features,
     score_frame,
     table_one,
 )
@@ -175,11 +179,15 @@ def read_rgb(path: str | Path, intrinsics: SensorIntrinsics | None = None) -> np
     return cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
 
 
-def _load_extractor(method: str, threads: int | None = None) -> tuple[Extractor | None, str]:
+def _load_extractor(
+    method: str, threads: int | None = None, backend: str = "auto", precision: str = "fp32"
+) -> tuple[Extractor | None, str]:
     """The extractor of ``method`` and "" or None and why it is not available."""
     options: dict[str, Any] = {}
     if method == "nnalf" and threads is not None:
         options["threads"] = threads
+    if method == "nnalf" and (backend != "auto" or precision != "fp32"):
+        options.update(backend=backend, precision=precision)
     try:
         return make_extractor(method, **options), ""
     except Exception as error:  # any failure to build it (unregistered, weights missing) means unavailable
@@ -294,24 +302,30 @@ def extract_rgb_image(
     colour_model: ColourGradientModel,
     model: TactileModel,
     background: np.ndarray | None = None,
+    corners: bool = True,
 ) -> tuple[ContourLine | None, dict[str, Any]]:
-    """The contour of one RGB tactile image and its JSON result (less ``file``), see the module docstring."""
+    """The contour of one RGB tactile image and its JSON result (less ``file``), see the module
+    docstring: the segmenter service's code path (``measure_frame``) on the depth from RGB."""
     t0 = time.perf_counter()
     bg = background if background is not None else estimate_background(rgb)
-    depth = depth_from_rgb(rgb, bg, colour_model)
-    line = extractor.extract(rgb if _takes_rgb(extractor) else normalise_depth(depth))
-    features = None if line is None else line_to_features(line, depth, model)
+    depth = frame_depth(rgb, None, bg, colour_model, model)
+    measured = measure_frame(rgb, depth, extractor, model, corners)
+    line = measured.line
     elapsed = (time.perf_counter() - t0) * 1e3
     result: dict[str, Any] = {"contact": line is not None}
     result["center_px"] = None if line is None else [float(c) for c in line.center_px]
     result["angle_rad"] = None if line is None else float(line.angle_rad)
-    if features is None:
+    if measured.features is None:
         result.update(s1=None, s2=None, xi=None)
     else:
-        s1, s2, xi = features
+        s1, s2, xi = measured.features
         result["s1"] = [float(x) for x in s1]
         result["s2"] = [float(x) for x in s2]
         result["xi"] = {name: float(x) for name, x in zip(FEATURE_NAMES, xi, strict=True)}
+    # What the segmenter service would publish: in contact only with features, else why not.
+    result["measurement"] = measured.contact
+    result["reason"] = measured.reason
+    result["corner"] = None if measured.corner is None else [float(x) for x in measured.corner]
     result["time_ms"] = elapsed
     return line, result
 
@@ -345,7 +359,7 @@ def _format_result(result: dict[str, Any]) -> str:
     x, y = result["center_px"]
     text = f"{result['file']}: contour at ({x:.1f}, {y:.1f}) px, angle {result['angle_rad']:+.4f} rad"
     if result["xi"] is None:
-        text += "; no tactile points (the line misses a column or the depth there)"
+        text += "; no measurement: " + REASONS.get(result.get("reason") or "", "no tactile points")
     else:
         xi = result["xi"]
         text += (
@@ -356,7 +370,7 @@ def _format_result(result: dict[str, Any]) -> str:
 
 
 def cmd_extract(args: argparse.Namespace) -> int:
-    extractor, why = _load_extractor(args.method)
+    extractor, why = _load_extractor(args.method, None, args.backend, args.precision)
     if extractor is None:
         print(f"vbt extract: {why}", file=sys.stderr)
         return 2
@@ -376,7 +390,7 @@ def cmd_extract(args: argparse.Namespace) -> int:
     for name in args.images:
         try:
             rgb = read_rgb(name)
-            line, result = extract_rgb_image(rgb, extractor, colour_model, model, background)
+            line, result = extract_rgb_image(rgb, extractor, colour_model, model, background, args.corners)
         except ValueError as error:
             failed += 1
             result, line, rgb = {"error": str(error)}, None, None
@@ -654,6 +668,21 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     extract.add_argument("--background", default=None, help="the sensor's no-contact image (PNG)")
     extract.add_argument("--overlay", default=None, help="folder for the images with the contour drawn")
     extract.add_argument("--json", action="store_true", help="print a JSON list, one object per image")
+    extract.add_argument(
+        "--no-corners",
+        dest="corners",
+        action="store_false",
+        help="the extractor's line alone, no corner (the segmenter's corners = false)",
+    )
+    extract.add_argument(
+        "--backend",
+        choices=("auto", "torch", "onnxruntime"),
+        default="auto",
+        help="NNaLF's inference (the segmenter's backend; auto: ONNX Runtime on the CPU)",
+    )
+    extract.add_argument(
+        "--precision", choices=("fp32", "int8"), default="fp32", help="NNaLF's ONNX Runtime precision"
+    )
     extract.add_argument("images", nargs="+", help="tactile images, 320 x 240 RGB")
     extract.set_defaults(func=cmd_extract)
 
