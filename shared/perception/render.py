@@ -676,6 +676,12 @@ class TactileRenderer:
         self._lights_mz = (-self._lights[:, 2]).astype(np.float32)
         self._mix_scaled = (self._mix / self._flat[:, None]).T.astype(np.float32)  # (light, channel)
         self._ambient_scaled = (self._ambient / self._flat).astype(np.float32)
+        # The same as cv2.transform matrices: per light (x, y, -z) of its direction; per channel
+        # the lights' responses and the ambient share as the affine column.
+        rows = np.stack([self._lights_x, self._lights_y, self._lights_mz], axis=1)
+        self._light_rows = rows.astype(np.float32)
+        self._mix_affine = np.hstack([self._mix_scaled.T, self._ambient_scaled[:, None]]).astype(np.float32)
+        self._noise_gain = np.diag(self._noise_std).astype(np.float32)  # per channel, as a transform
         # Camera noise: a bank of several frames' worth of normal deviates, redrawn from ``rng``
         # every few frames; each frame takes a random window of it (drawing 230k normals per frame
         # would be a third of the frame's time).
@@ -755,18 +761,14 @@ class TactileRenderer:
         zx = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE) * scale
         zy = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE) * scale
         inv_norm = 1.0 / np.sqrt(1.0 + zx * zx + zy * zy)
-        # Normal toward the camera: (zx, zy, -1) / norm; a Lambert term per light, all at once.
-        lam = self._lam
-        np.multiply(zx[..., None], self._lights_x, out=lam)
-        lam += zy[..., None] * self._lights_y
-        lam += self._lights_mz
-        lam *= inv_norm[..., None]
+        # The unit normal toward the camera, (zx, zy, -1) / norm with its z negated, per pixel; a
+        # Lambert term per light is one 3 x 3 transform of it (cv2.transform: numpy's broadcasting
+        # over a trailing axis of 3 took 10 times as long as the rest of the frame).
+        normal = cv2.merge([zx * inv_norm, zy * inv_norm, inv_norm])
+        lam = cv2.transform(normal, self._light_rows, dst=self._lam)
         np.maximum(lam, 0.0, out=lam)
         # Each channel: its ambient share plus its response to each light, over the flat gel's.
-        shade = self._shade
-        np.matmul(lam.reshape(-1, 3), self._mix_scaled, out=shade.reshape(-1, 3))
-        shade += self._ambient_scaled
-        return shade
+        return cv2.transform(lam, self._mix_affine, dst=self._shade)
 
     def render(
         self,
@@ -794,7 +796,7 @@ class TactileRenderer:
             img = self.background.copy()
         if p.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
-        img += self._noise(img.shape) * self._noise_std
+        img += cv2.transform(self._noise(img.shape), self._noise_gain)
         rgb = np.clip(img + 0.5, 0.0, 255.0).astype(np.uint8)
         depth = (np.float32(k.z_rest) - h).astype(np.float32)
         contour_px, s1, s2, xi = self._ground_truth(crest, depth)
