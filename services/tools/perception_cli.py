@@ -494,7 +494,13 @@ def _box_plots(rows: dict[str, list[dict[str, Any]]], methods: Sequence[str], pa
 
 
 def evaluate_extractors(
-    dataset: Path, out: Path, methods: Sequence[str], progress: bool = True, threads: int | None = None
+    dataset: Path,
+    out: Path,
+    methods: Sequence[str],
+    progress: bool = True,
+    threads: int | None = None,
+    backend: str = "auto",
+    precision: str = "fp32",
 ) -> tuple[dict[str, Any], dict[str, str]]:
     """Run the methods over a dataset and write table.json, table.md, details.json, per_frame.csv
     and the box plots (figure7.png, figure7_multi_contact.png); returns the table and the reasons
@@ -506,7 +512,7 @@ def evaluate_extractors(
     extractors: dict[str, Extractor] = {}
     reasons: dict[str, str] = {}
     for m in methods:
-        ex, why = _load_extractor(m, threads)
+        ex, why = _load_extractor(m, threads, backend, precision)
         if ex is None:
             reasons[m] = why
         else:
@@ -600,7 +606,13 @@ def cmd_eval_extractors(args: argparse.Namespace) -> int:
     methods = list(dict.fromkeys(args.methods))
     try:
         _, reasons = evaluate_extractors(
-            Path(args.dataset), Path(args.out), methods, not args.quiet, args.threads
+            Path(args.dataset),
+            Path(args.out),
+            methods,
+            not args.quiet,
+            args.threads,
+            getattr(args, "backend", "auto"),
+            getattr(args, "precision", "fp32"),
         )
     except ValueError as error:
         print(f"vbt eval-extractors: {error}", file=sys.stderr)
@@ -695,6 +707,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         type=_positive_int,
         default=None,
         help="NNaLF's torch threads (default: torch's; 1 on a machine whose other cores are busy)",
+    )
+    evaluate.add_argument(
+        "--backend", choices=("auto", "torch", "onnxruntime"), default="auto", help="NNaLF's inference"
+    )
+    evaluate.add_argument(
+        "--precision", choices=("fp32", "int8"), default="fp32", help="NNaLF's ONNX Runtime precision"
     )
     evaluate.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluate.set_defaults(func=cmd_eval_extractors)
