@@ -1,21 +1,18 @@
-"""Speed of the contour extractors (Table I's time column) and of the labelled frame renderer.
+"""Speed of NNaLF's inference backends against the torch fp32 reference, of the classical
+extractors, and of the simulated camera, on one CPU thread.
 
-``render_fps``: the renderer on one core, as the simulator calls it each frame: a straight edge
-pressed at a random pose (``ridge_depth_map``, the object's depth along each pixel's ray) turned
-into the gel's deformation, shading, blur and noise (``TactileRenderer.render``), 1 / the median
-time of a frame over ``--render-frames`` poses. Then it makes ``--frames`` labelled frames of the
-training distribution (``make_sample``: the scene with distractors, the frame and the labels,
-which render the target alone again; ``labelled_sample_fps`` is their rate) and times each
-extractor on them, from its input image to the features (the line, then s1, s2 and xi by
-``line_to_features`` with the depth label), ``--repeats`` calls cycling over the frames after a
-warm-up: the classical methods on the normalised depth label (``normalise_depth``, not timed),
-NNaLF on the RGB image with 2 torch threads (the 2-core budget). Prints one JSON line::
-
-    {"nnalf_ms": {"median", "p99"} | null, "ealf_ms": ..., "eaef_ms": ..., "caef_ms": ...,
-     "render_fps": ..., "labelled_sample_fps": ..., "frames": ..., "repeats": ..., "threads": {...}}
-
-``nnalf_ms`` is null when ``make_extractor("nnalf")`` fails (the reason goes to stderr). Run:
-``nice .venv/bin/python benchmarks/perception_speed.py [--frames 40] [--repeats 200]``.
+NNaLF: each backend (torch traced fp32, the reference; ONNX Runtime fp32; ONNX Runtime int8; and
+those of any ``--weights`` checkpoint, e.g. a smaller network) times the whole frame, from the
+320 x 240 RGB frame to s1, s2, xi (resize, network, line fit, ``line_to_features`` with the depth
+label), and the network alone (``probabilities``). The backends take turns frame by frame, so a
+busy machine slows them alike: ``ratio`` is each median over the torch fp32 one of the same run.
+The classical extractors run on the normalised depth label. ``render_fps``: a straight edge at a
+random pose, its depth map and the rendered frame (``ridge_depth_map`` + ``TactileRenderer.render``),
+1 / the median frame. Frames: ``--frames`` labelled frames of the training distribution
+(``make_sample``), cycled ``--repeats`` times after a warm-up. Prints one JSON line (with
+``machine``: CPU, cores, load, versions); ``--write`` also writes the table into
+docs/perception.md (its "perception-speed" section). Run:
+``nice .venv/bin/python benchmarks/perception_speed.py [--frames 40] [--repeats 400] [--write]``.
 """
 
 from __future__ import annotations
@@ -24,25 +21,30 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
 
+from services.tools.provenance import machine_info, write_section
 from shared.perception.dataset import make_sample
-from shared.perception.extractors import Extractor, make_extractor, normalise_depth
+from shared.perception.extractors import make_extractor, normalise_depth
 from shared.perception.lines import line_to_features
+from shared.perception.nnalf import DEFAULT_WEIGHTS, NnalfExtractor, make_nnalf_extractor
 from shared.perception.render import RidgeProfile, TactileRenderer, ridge_depth_map
 from shared.tactile_model import SensorIntrinsics, TactileModel
 
-METHODS = ("nnalf", "ealf", "eaef", "caef")
+CLASSICAL = ("ealf", "eaef", "caef")
 SEED = 20240  # a seed of its own, so the frames are not those of a dataset made with the defaults
+DOC = Path(__file__).resolve().parents[1] / "docs" / "perception.md"
+COMMAND = "python benchmarks/perception_speed.py --write"
 
 
 def render_fps(n: int) -> float:
     """Frames per second of pose -> depth map -> rendered frame on one core (median frame)."""
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
     k = SensorIntrinsics()
     rng = np.random.default_rng(SEED)
     renderer = TactileRenderer(k, rng=rng)
@@ -61,56 +63,144 @@ def render_fps(n: int) -> float:
         renderer.render(depth_map, target_contour_C=crest)
         if i >= 3:  # after a warm-up
             times.append(time.perf_counter() - t0)
-    cv2.setNumThreads(threads)
     return 1.0 / float(np.median(times))
+
+
+def _stats(times_s: list[float], base_s: float | None = None) -> dict[str, float]:
+    median = float(np.median(times_s))
+    out = {"median_ms": round(1e3 * median, 3), "p99_ms": round(1e3 * float(np.percentile(times_s, 99)), 3)}
+    if base_s is not None:
+        out["ratio"] = round(median / base_s, 3)
+    return out
+
+
+def nnalf_backends(weights: list[Path]) -> dict[str, NnalfExtractor]:
+    """The extractors to time, named: the shipped checkpoint's torch fp32 reference first."""
+    out: dict[str, NnalfExtractor] = {}
+    for ckpt in weights:
+        tag = "" if ckpt == DEFAULT_WEIGHTS else f"{ckpt.stem}:"
+        for name, options in (
+            ("torch-fp32", {"backend": "torch"}),
+            ("onnxruntime-fp32", {"backend": "onnxruntime"}),
+            ("onnxruntime-int8", {"backend": "onnxruntime", "precision": "int8"}),
+        ):
+            try:
+                out[tag + name] = make_nnalf_extractor(weights=ckpt, threads=1, **options)  # type: ignore[arg-type]
+            except Exception as error:  # a backend that is not installed is reported, not fatal
+                print(f"perception_speed: {tag}{name} not available: {error}", file=sys.stderr)
+    return out
+
+
+def time_nnalf(
+    extractors: dict[str, NnalfExtractor], samples: list[Any], model: TactileModel, repeats: int
+) -> dict[str, dict[str, Any]]:
+    """Frame -> features and the network alone, the backends in turn on each frame."""
+    frame_t: dict[str, list[float]] = {n: [] for n in extractors}
+    net_t: dict[str, list[float]] = {n: [] for n in extractors}
+    calls: dict[str, tuple[Callable[[int], object], Callable[[int], object]]] = {}
+    for name, ex in extractors.items():
+
+        def frame(i: int, ex: NnalfExtractor = ex) -> object:
+            line = ex.extract_rgb(samples[i].rgb)
+            return None if line is None else line_to_features(line, samples[i].depth, model)
+
+        def net(i: int, ex: NnalfExtractor = ex) -> object:
+            return ex.segment(samples[i].rgb)
+
+        calls[name] = (frame, net)
+        for i in range(min(10, len(samples))):  # warm-up (a traced network optimises on first use)
+            frame(i)
+    for r in range(repeats):
+        i = r % len(samples)
+        for name, (frame, net) in calls.items():
+            t0 = time.perf_counter()
+            frame(i)
+            t1 = time.perf_counter()
+            net(i)
+            t2 = time.perf_counter()
+            frame_t[name].append(t1 - t0)
+            net_t[name].append(t2 - t1)
+    base = next(iter(extractors), None)
+    report = {}
+    for name in extractors:
+        report[name] = {
+            "frame": _stats(frame_t[name], float(np.median(frame_t[base])) if base else None),
+            "network": _stats(net_t[name], float(np.median(net_t[base])) if base else None),
+        }
+    return report
+
+
+def time_classical(samples: list[Any], model: TactileModel, repeats: int) -> dict[str, dict[str, float]]:
+    depth_u8 = [normalise_depth(s.depth) for s in samples]
+    report = {}
+    for name in CLASSICAL:
+        extractor = make_extractor(name)
+
+        def to_features(i: int, extractor: Any = extractor) -> object:
+            line = extractor.extract(depth_u8[i])
+            return None if line is None else line_to_features(line, samples[i].depth, model)
+
+        for i in range(min(10, len(samples))):
+            to_features(i)
+        times = []
+        for r in range(repeats):
+            t0 = time.perf_counter()
+            to_features(r % len(samples))
+            times.append(time.perf_counter() - t0)
+        report[name] = _stats(times)
+    return report
+
+
+def markdown(report: dict[str, Any]) -> str:
+    rows = [
+        "| NNaLF backend | frame to features, median [ms] | ratio to torch fp32 | p99 [ms] "
+        "| network alone, median [ms] | ratio |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in report["nnalf"].items():
+        f, n = r["frame"], r["network"]
+        rows.append(
+            f"| {name} | {f['median_ms']:.2f} | {f.get('ratio', 1.0):.2f} | {f['p99_ms']:.1f} "
+            f"| {n['median_ms']:.2f} | {n.get('ratio', 1.0):.2f} |"
+        )
+    classical = ", ".join(f"{k} {v['median_ms']:.2f} ms" for k, v in report["classical"].items())
+    rows += [
+        "",
+        f"Classical extractors (median, depth label to features): {classical}. Renderer: "
+        f"{report['render_fps']:.0f} frames/s on one core (a straight edge at a random pose, its depth "
+        f"map and the frame). {report['frames']} frames, {report['repeats']} calls each, one thread.",
+    ]
+    return "\n".join(rows)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40)
-    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=400)
     parser.add_argument("--render-frames", type=int, default=100)
+    parser.add_argument(
+        "--weights", nargs="*", default=[], help="more NNaLF checkpoints to time (e.g. a smaller network)"
+    )
+    parser.add_argument("--write", action="store_true", help=f"write the table into {DOC}")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    cv2.setNumThreads(1)
     fps = render_fps(args.render_frames)
-    torch.set_num_threads(2)
     model = TactileModel()
-    t0 = time.perf_counter()
     samples = [make_sample(SEED, i, "train", model) for i in range(args.frames)]
-    sample_fps = args.frames / (time.perf_counter() - t0)
-    depth_u8 = [normalise_depth(s.depth) for s in samples]
-    rgb = [s.rgb for s in samples]
-    report: dict[str, object] = {}
-    for name in METHODS:
-        try:
-            extractor = make_extractor(name)
-        except Exception as error:  # unregistered or its weights missing: reported, not fatal
-            print(f"perception_speed: {name} not available: {error}", file=sys.stderr)
-            report[f"{name}_ms"] = None
-            continue
-        images = rgb if getattr(extractor, "input_kind", "depth") == "rgb" else depth_u8
-
-        def to_features(i: int, extractor: Extractor = extractor, images: list = images) -> object:
-            line = extractor.extract(images[i])
-            return None if line is None else line_to_features(line, samples[i].depth, model)
-
-        for i in range(min(10, len(images))):  # warm-up (a traced network compiles on first use)
-            to_features(i)
-        times = []
-        for r in range(args.repeats):
-            t1 = time.perf_counter()
-            to_features(r % len(images))
-            times.append((time.perf_counter() - t1) * 1e3)
-        report[f"{name}_ms"] = {
-            "median": round(float(np.median(times)), 3),
-            "p99": round(float(np.percentile(times, 99)), 3),
-        }
-    report["render_fps"] = round(fps, 1)
-    report["labelled_sample_fps"] = round(sample_fps, 1)
-    report["frames"] = args.frames
-    report["repeats"] = args.repeats
-    report["threads"] = {"torch": torch.get_num_threads(), "cv2": cv2.getNumThreads()}
+    extractors = nnalf_backends([DEFAULT_WEIGHTS, *(Path(w) for w in args.weights)])
+    report: dict[str, Any] = {
+        "nnalf": time_nnalf(extractors, samples, model, args.repeats),
+        "classical": time_classical(samples, model, max(50, args.repeats // 4)),
+        "render_fps": round(fps, 1),
+        "frames": args.frames,
+        "repeats": args.repeats,
+        "threads": {"torch": torch.get_num_threads(), "cv2": cv2.getNumThreads(), "onnxruntime": 1},
+        "machine": machine_info(),
+    }
     print(json.dumps(report))
+    if args.write:
+        write_section(DOC, "perception-speed", markdown(report), COMMAND)
 
 
 if __name__ == "__main__":
