@@ -211,7 +211,7 @@ def test_eval_extractors_scores_an_exact_detector_zero(
         def extract(self, depth_u8: np.ndarray) -> ContourLine | None:
             return truth[depth_u8.tobytes()]
 
-    monkeypatch.setattr(perception_cli, "_load_extractor", lambda method, threads=None: (Oracle(), ""))
+    monkeypatch.setattr(perception_cli, "_load_extractor", lambda method, *options: (Oracle(), ""))
     table, _ = perception_cli.evaluate_extractors(dataset, tmp_path / "eval", ["ealf"], progress=False)
     entry = table["all"]["ealf"]
     assert entry["discrepancy_pct"] == 0.0
