@@ -40,7 +40,6 @@ from shared.tactile_model import SensorIntrinsics, TactileModel
 CLASSICAL = ("ealf", "eaef", "caef")
 SEED = 20240  # a seed of its own, so the frames are not those of a dataset made with the defaults
 DOC = Path(__file__).resolve().parents[1] / "docs" / "perception.md"
-COMMAND = "python benchmarks/perception_speed.py --write"
 
 
 def render_fps(n: int) -> float:
@@ -173,6 +172,11 @@ def markdown(report: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def _command() -> str:
+    """The command line that ran, as the docs' header names it."""
+    return " ".join(["python", f"benchmarks/{Path(__file__).name}", *sys.argv[1:]])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40)
@@ -200,7 +204,7 @@ def main() -> None:
     }
     print(json.dumps(report))
     if args.write:
-        write_section(DOC, "perception-speed", markdown(report), COMMAND)
+        write_section(DOC, "perception-speed", markdown(report), _command())
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -31,7 +32,6 @@ from shared.sim.world_render import WorldRenderer
 from shared.tactile_model import SensorIntrinsics, TactileModel
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "perception.md"
-COMMAND = "python benchmarks/render_speed.py --write"
 
 
 def _rate(fn: Callable[[], object], n: int, repeats: int = 5) -> float:
@@ -69,6 +69,11 @@ def camera_rates(scenario: str, n_poses: int = 20) -> tuple[float, float]:
     return frames, depth
 
 
+def _command() -> str:
+    """The command line that ran, as the docs' header names it."""
+    return " ".join(["python", f"benchmarks/{Path(__file__).name}", *sys.argv[1:]])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="hexagon", help="the scenario whose contour the poses follow")
@@ -103,7 +108,7 @@ def main() -> None:
             f"| {camera_fps:.0f} frames/s | {world_depth_fps:.0f} /s | {render_fps:.0f} /s "
             f"| {geometry_fps:.0f} /s |"
         )
-        write_section(DOC, "render-speed", body, COMMAND)
+        write_section(DOC, "render-speed", body, _command())
 
 
 if __name__ == "__main__":
