@@ -212,7 +212,8 @@ class OnnxSegmenter:
     """:class:`~shared.perception.nnalf.Segmenter`'s interface on ONNX Runtime (CPU).
 
     ``threads``: ONNX Runtime's intra-op threads for this session (None: its default, one per
-    physical core); one inter-op thread, operators run in sequence.
+    physical core), which sleep rather than spin between operators; one inter-op thread,
+    operators run in sequence.
     """
 
     backend = "onnxruntime"
@@ -236,6 +237,8 @@ class OnnxSegmenter:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.inter_op_num_threads = 1
+        # Workers that spin between operators take a core from the control path on a busy machine.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         if threads is not None:
             options.intra_op_num_threads = int(threads)
         self._session: Any = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
