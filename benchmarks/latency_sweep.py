@@ -3,7 +3,7 @@ the latency governor (shared/controllers/governor.py).
 
 A slower machine delays every measurement (the segmenter, the hops, the estimator's tick); the
 feature-level simulation can delay them on purpose. For each scenario at its speed (`hexagon` at
-1 cm/s and `s-shape` at 2 cm/s by default: issue 10's targets) and each latency range (the
+1 cm/s and `s-shape` at 2 cm/s by default: the project's speed targets) and each latency range (the
 simulated capture-to-availability latency, uniform in [lo, hi]; the default graph's is 40 to 70
 ms), VBT-MPC runs 5 trials (``--trials``; the S-shape's push in trial 3) with the governor as
 shipped and with it off (``enabled = false``), on the feature-level graph
