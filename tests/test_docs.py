@@ -139,3 +139,14 @@ def test_the_readmes_results_are_the_generated_ones() -> None:
 def test_every_page_the_readme_names_exists() -> None:
     named = set(re.findall(r"`(docs/[\w-]+\.md|CHANGELOG\.md)`", README.read_text()))
     assert named and all((ROOT / n).is_file() for n in named), sorted(n for n in named if not (ROOT / n).is_file())
+
+
+def test_the_design_notes_are_short_and_every_section_cited_exists() -> None:
+    design = (ROOT / "docs" / "design.md").read_text()
+    assert len(design.splitlines()) <= 400
+    headings = {line.lstrip("#").strip() for line in design.splitlines() if line.startswith("#")}
+    cited = set()
+    for path in [*ROOT.glob("*.md"), *(ROOT / "docs").glob("*.md"), *ROOT.glob("[sbtc]*/**/*.py")]:
+        found = re.findall(r'design\.md`?,?\s+"([^"]+)"', path.read_text())
+        cited |= {(path.name, re.sub(r"\s*\n\s*#?\s*", " ", s)) for s in found}  # wrapped, in comments too
+    assert cited and not {c for c in cited if c[1] not in headings}, sorted(c for c in cited if c[1] not in headings)
