@@ -2,7 +2,10 @@
 
 Every experiment runs trials with `vbt run`'s machinery (tuned gains from config/controllers/,
 evaluation seed 0, apart from the tuning seed) and writes its figures to DIR/EXPERIMENT.json, the
-per-run summaries and plots under DIR/runs/, and all tables to DIR/results.md.
+per-run summaries and plots under DIR/runs/, and all tables to DIR/results.md. With ``--write``
+the tables also go into a docs page (docs/results.md), in a block of their own per measurement
+model under the provenance header (date, commit, CPU, cores, package versions), so that every
+figure there says what made it.
 """
 
 from __future__ import annotations
@@ -245,6 +248,40 @@ def run_experiments(
     return results
 
 
+# The docs page's block per measurement model, and its heading (None: the scenarios' own, measured).
+PAGE_SECTIONS = {
+    "measured": "## Measured model (the default)",
+    "white": "## White noise (the paper's Table I: 10.4 px, 0.034 rad)",
+}
+DEFAULT_PAGE = "docs/results.md"
+
+
+def experiments_command(args: argparse.Namespace) -> str:
+    """The command line that reproduces this run's tables (what the page's header names)."""
+    parts = ["vbt experiments"]
+    if args.only:
+        parts.append("--only " + " ".join(args.only))
+    if args.measurement_model:
+        parts.append(f"--measurement-model {args.measurement_model}")
+    if args.tables_only:
+        parts.append("--tables-only")
+    parts.append("--write" if args.write == DEFAULT_PAGE else f"--write {args.write}")
+    return " ".join(parts)
+
+
+def write_page(results: Path, page: Path, measurement_model: str | None, command: str) -> Path:
+    """Put results.md's tables into ``page`` as the block of their measurement model, under the
+    provenance header for ``command``; the rest of the page (the other model's block, the text
+    around) is kept as it is."""
+    from services.tools.provenance import write_section
+
+    model = measurement_model or "measured"
+    tables = results.read_text().strip()
+    if not tables:
+        raise ValueError(f"{results}: no tables to write")
+    return write_section(page, f"experiments-{model}", f"{PAGE_SECTIONS[model]}\n\n{tables}\n", command)
+
+
 def cmd_experiments(args: argparse.Namespace) -> int:
     names = args.only or list(EXPERIMENTS)
     unknown = sorted(set(names) - set(EXPERIMENTS))
@@ -259,6 +296,9 @@ def cmd_experiments(args: argparse.Namespace) -> int:
         print(f"vbt experiments: {error}", file=sys.stderr)
         return 2
     print(f"tables in {results}")
+    if args.write:
+        page = write_page(results, Path(args.write), args.measurement_model, experiments_command(args))
+        print(f"written into {page}")
     return 0
 
 
@@ -278,5 +318,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="the simulated features' errors: NNaLF's measured ones (the default of the scenarios) "
         "or the paper's white noise",
+    )
+    experiments.add_argument(
+        "--write",
+        nargs="?",
+        const=DEFAULT_PAGE,
+        default=None,
+        metavar="PAGE",
+        help=f"also write the tables into PAGE (default {DEFAULT_PAGE}) under a provenance header",
     )
     experiments.set_defaults(func=cmd_experiments)
