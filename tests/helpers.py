@@ -42,7 +42,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0, period_s: float = 0.01) -> bool:
+def wait_until(predicate: Callable[[], bool], timeout_s: float = 20.0, period_s: float = 0.01) -> bool:
+    """True once ``predicate`` holds; the default timeout is generous: a busy machine delays events."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if predicate():

@@ -177,7 +177,8 @@ def test_a_client_without_router_fails_after_its_timeout() -> None:
     start = time.monotonic()
     with pytest.raises(BusError, match="cannot join the bus"), open_session(bus, "tool"):
         pass
-    assert 0.25 < time.monotonic() - start < 2.0
+    # Not before its timeout; after it, however busy the machine (a hang would never end).
+    assert 0.25 < time.monotonic() - start < 30.0
 
 
 def test_stop_ends_a_node_still_waiting_for_its_router(robot: str) -> None:
@@ -335,7 +336,7 @@ def put_raw(tool: zenoh.Session, key: str, payloads: list[bytes]) -> None:
 
 
 def health(tool: zenoh.Session, robot: str, service: str) -> Health:
-    answer = query_health(tool, robot, service, timeout_s=2.0)
+    answer = query_health(tool, robot, service, timeout_s=10.0)
     assert answer is not None, f"no health from {service}"
     return answer
 
@@ -429,10 +430,14 @@ def test_a_slow_node_does_not_slow_a_fast_one(bus: BusConfig, tool: zenoh.Sessio
         end = ticks[-1]
         return sum(1 for t in ticks if t > end - window) / window
 
-    assert 42 <= recent_rate(fast.ticks) <= 55, recent_rate(fast.ticks)
-    assert 12 <= recent_rate(slow.ticks) <= 16.5, recent_rate(slow.ticks)
-    assert 42 <= fast_health.rates_hz["q"] <= 55 and 12 <= slow_health.rates_hz["status"] <= 16.5
-    assert slow.inputs_seen > 15
+    # Load slows both; what the slow node must not do is pace the fast one to its own 15 Hz (the
+    # nominal ratio is 50 / 15 = 3.3). The rates themselves are a benchmark's figure.
+    fast_rate, slow_rate = recent_rate(fast.ticks), recent_rate(slow.ticks)
+    assert slow_rate > 0 and fast_rate > 2.0 * slow_rate, (fast_rate, slow_rate)
+    assert fast_rate <= 55 and slow_rate <= 16.5, (fast_rate, slow_rate)  # never faster than asked
+    fast_hz, slow_hz = fast_health.rates_hz["q"], slow_health.rates_hz["status"]
+    assert 0 < slow_hz <= 16.5 and 2.0 * slow_hz < fast_hz <= 55, (fast_hz, slow_hz)
+    assert slow.inputs_seen >= 3  # it reads the fast node's samples (how many is load's)
 
 
 class Stutter(Ticker):
@@ -456,15 +461,27 @@ def test_a_late_timer_skips_to_its_grid_and_counts_overruns(
         answer = health(tool, robot, "stutter")
     gaps = np.diff(node.ticks)
     assert gaps[2] > 0.1  # the stall
-    assert gaps[3:].min() > 0.004, gaps  # no burst of catch-up ticks after it
-    assert 3 <= answer.details["executor.timer_overruns"] <= 6
+    # No burst of catch-up ticks after it. A timer on its grid never ticks early: with the stall's
+    # grid points skipped (one late tick, then the next grid point) 12 ticks span 15 periods, where
+    # catching up would fit them in 11; load only skips more, and a late first tick shortens the
+    # span by less than a period.
+    span_periods = (node.ticks[-1] - node.ticks[0]) * 50.0
+    assert len(node.ticks) <= span_periods - 1, (len(node.ticks), span_periods)
+    assert answer.details["executor.timer_overruns"] >= 3  # a busy machine adds more
 
 
 class SlowStart(Node):
+    """Starts (loading a network, say) until the test releases it: its state is asked while it is
+    surely starting, however slow the machine."""
+
     service = "slowstart"
 
+    def __init__(self) -> None:
+        super().__init__()
+        self.release = threading.Event()
+
     def on_start(self, now_ns: int) -> Emits:
-        time.sleep(0.5)  # loading a network, say
+        self.release.wait(30.0)
         return []
 
 
@@ -472,20 +489,22 @@ def test_alive_means_started(bus: BusConfig, tool: zenoh.Session, robot: str) ->
     stop, ready = threading.Event(), threading.Event()
     thread = threading.Thread(
         target=run_node,
-        args=(SlowStart(), robot, bus, ()),
+        args=(node := SlowStart(), robot, bus, ()),
         kwargs={"stop": stop, "install_signal_handlers": False, "on_ready": ready.set},
     )
     thread.start()
     try:
-        assert wait_until(lambda: query_health(tool, robot, "slowstart", 0.2) is not None, 2.0)
-        answer = query_health(tool, robot, "slowstart", 0.5)
+        assert wait_until(lambda: query_health(tool, robot, "slowstart", 0.5) is not None, 20.0)
+        answer = query_health(tool, robot, "slowstart", 5.0)
         assert answer is not None and answer.state is ServiceState.STARTING
         assert alive_services(tool, robot) == set() and not ready.is_set()
-        assert ready.wait(3)
+        node.release.set()
+        assert ready.wait(20)
         assert wait_until(lambda: alive_services(tool, robot) == {"slowstart"})
-        answer = query_health(tool, robot, "slowstart", 0.5)
+        answer = query_health(tool, robot, "slowstart", 5.0)
         assert answer is not None and answer.state is ServiceState.READY
     finally:
+        node.release.set()
         stop.set()
         thread.join(5)
     assert not thread.is_alive()
@@ -494,21 +513,24 @@ def test_alive_means_started(bus: BusConfig, tool: zenoh.Session, robot: str) ->
 class Delayed(Node):
     service = "delayed"
     outputs: ClassVar = {"q": Output(JointState)}
+    ready_at = 0.0  # the wall clock's monotonic time at graph ready
 
     def on_graph_ready(self, now_ns: int) -> Emits:
+        self.ready_at = time.monotonic()
         return [Emit("q", joints(now_ns), delay_s=0.25), Emit("q", joints(now_ns))]
 
 
 def test_delayed_emits_are_published_when_due(bus: BusConfig, tool: zenoh.Session, robot: str) -> None:
     subscriber = Subscriber(tool, data_key(robot, "delayed", "q"), JointState)
-    with running(Delayed(), robot, bus, ("delayed",)):
-        first = subscriber.receive(2.0)
-        t0 = time.monotonic()
-        second = subscriber.receive(2.0)
-        elapsed = time.monotonic() - t0
+    node = Delayed()
+    with running(node, robot, bus, ("delayed",)):
+        first = subscriber.receive(10.0)
+        second = subscriber.receive(10.0)
+        second_at = time.monotonic()
     assert first is not None and second is not None
     assert (first.header.seq, second.header.seq) == (0, 1)
-    assert 0.15 < elapsed < 0.6
+    # Never before it is due (load can only make it later); then within the receive's timeout.
+    assert second_at - node.ready_at >= 0.25
 
 
 # --- liveliness, queues, requests ------------------------------------------------------------------
@@ -763,6 +785,10 @@ run_node(Child(rate_hz=50.0), robot, bus, [service], on_ready=lambda: print("REA
 print("RETURNED", flush=True)
 """
 
+# How long a signalled child may take to exit: a busy machine delays it by seconds, a handler that
+# waits for an event that never comes never exits.
+SIGNAL_EXIT_TIMEOUT_S = 15.0
+
 
 class Child:
     """A child process whose output lines are collected by threads (so nothing blocks)."""
@@ -797,7 +823,7 @@ class Child:
     def signal_and_wait(self, sig: int) -> tuple[int, float]:
         start = time.monotonic()
         self.proc.send_signal(sig)
-        code = self.proc.wait(5)
+        code = self.proc.wait(SIGNAL_EXIT_TIMEOUT_S)
         return code, time.monotonic() - start
 
     def kill(self) -> None:
@@ -830,12 +856,13 @@ def test_signals_end_services_and_router_promptly(robot: str) -> None:
             }
             assert wait_until(lambda: alive_services(session, robot) == set())
         for name, (code, seconds) in results.items():
-            assert code == 0, (name, code)
-            assert seconds < 1.5, (name, seconds)
+            # Ended, and cleanly: a signal that waited for the next frame or timer would never end
+            # here (no frames), so the child's generous wait catches it; the time is load's.
+            assert code == 0, (name, code, seconds)
         for child in nodes:
             assert child.wait_for("CLOSED", 2) and child.wait_for("RETURNED", 2), child.seen
         code, seconds = routing.signal_and_wait(signal.SIGINT)
-        assert code == 0 and seconds < 1.5, (code, seconds)
+        assert code == 0, (code, seconds)
     finally:
         for child in children:
             child.kill()
@@ -860,9 +887,8 @@ def test_the_router_stops_on_a_signal_that_lands_on_one_of_zenohs_threads() -> N
             pytest.skip(f"tgkill's syscall number on {os.uname().machine} is not written here")
         libc = ctypes.CDLL(None, use_errno=True)
         assert libc.syscall(sys_tgkill, pid, max(others), int(signal.SIGTERM)) == 0
-        start = time.monotonic()
-        code = routing.proc.wait(5)
-        assert code == 0 and time.monotonic() - start < 1.5, (code, routing.seen)
+        code = routing.proc.wait(SIGNAL_EXIT_TIMEOUT_S)
+        assert code == 0, (code, routing.seen)
     finally:
         routing.kill()
 

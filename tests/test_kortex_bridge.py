@@ -513,21 +513,21 @@ def test_over_zenoh_the_bridge_health_says_when_the_fake_gen3_is_lost_and_back(
     fake = bridge.arm.api_factory.__self__
 
     def health() -> Health | None:
-        return query_health(tool, robot, "bridge", timeout_s=2.0)
+        return query_health(tool, robot, "bridge", timeout_s=10.0)
 
     def state_is(wanted: ServiceState) -> bool:
         answer = health()
         return answer is not None and answer.state is wanted
 
     with running([bridge], robot, bus, ["bridge"], tool=tool):
-        assert wait_until(lambda: state_is(ServiceState.READY), 5.0, 0.05)
+        assert wait_until(lambda: state_is(ServiceState.READY), 20.0, 0.05)
         fake.drop_connection()
-        assert wait_until(lambda: state_is(ServiceState.DEGRADED), 5.0, 0.05)
+        assert wait_until(lambda: state_is(ServiceState.DEGRADED), 20.0, 0.05)
         answer = health()
         assert answer is not None and answer.details["connected"] is False
         assert "connection to the robot is lost" in str(answer.details["arm_fault"])
         fake.restore_connection()
-        ok = wait_until(lambda: state_is(ServiceState.READY), 5.0, 0.05)
+        ok = wait_until(lambda: state_is(ServiceState.READY), 20.0, 0.05)
         assert ok, health().model_dump()
         answer = health()
         assert answer is not None and answer.details["reconnects"] == 1

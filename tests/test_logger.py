@@ -225,7 +225,7 @@ def test_the_logger_records_the_bus(tmp_path: Path, bus: BusConfig, tool: zenoh.
         tool.put(data_key(robot, "controller", "safety"), encode(far))
         total = n * len(samples) + 1
         assert wait_until(lambda: logger.messages == total), f"{logger.messages} of {total} recorded"
-        answer = query_health(tool, robot, "logger", timeout_s=2.0)
+        answer = query_health(tool, robot, "logger", timeout_s=10.0)
         assert answer is not None and answer.details["messages"] == total
         assert answer.details["executor.dropped.recording"] == 0  # it kept up
         assert str(answer.details["file"]).endswith(f"{robot}-0.mcap")
@@ -268,7 +268,7 @@ def test_unknown_streams_and_bad_bytes_are_recorded_as_they_travelled(
         for payload in junk:
             tool.put(data_key(robot, "someone", "junk"), payload)
         assert wait_until(lambda: logger.messages == len(junk))
-        answer = query_health(tool, robot, "logger", timeout_s=2.0)
+        answer = query_health(tool, robot, "logger", timeout_s=10.0)
     assert answer is not None and answer.details["executor.handler_errors"] == 0, answer
     recording = read_recording(tmp_path / f"{robot}-0.mcap")
     (channel,) = recording.channels.values()

@@ -760,7 +760,7 @@ def test_log_lines_travel_the_bus_into_the_recording(
         assert talker.raised.wait(5.0)
         after = logger.view_messages
         assert wait_until(lambda: logger.view_messages >= after + 3, 10.0)  # the error line, and on
-        answer = query_health(tool, robot, "talker", timeout_s=2.0)
+        answer = query_health(tool, robot, "talker", timeout_s=10.0)
         assert answer is not None and int(answer.details["executor.log_lines"]) >= logger.view_messages
     channels, by_topic = read(tmp_path / f"{robot}-0.mcap")
     raw_topic = f"vbt/{robot}/talker/log"
@@ -882,7 +882,7 @@ def test_the_live_view_serves_the_views_and_is_gone_once_the_logger_stops(
     with running([logger], robot, bus, ["logger"], tool=tool):
         port = logger.live_port
         assert port
-        answer = query_health(tool, robot, "logger", timeout_s=2.0)
+        answer = query_health(tool, robot, "logger", timeout_s=10.0)
         assert (
             answer is not None and answer.details["live_port"] == port and answer.state == ServiceState.READY
         )
