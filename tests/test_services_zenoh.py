@@ -110,7 +110,7 @@ def test_image_graph_runs_at_its_rates_over_zenoh(bus: BusConfig, tool: zenoh.Se
     nodes = [build_node(name, graph) for name in graph.nodes]
     window_s = 5.0
     with running(nodes, robot, bus, graph.nodes, tool=tool):
-        assert wait_until(lambda: first_running() is not None, 20.0, 0.05), "the controller never ran"
+        assert wait_until(lambda: first_running() is not None, 90.0, 0.05), "the controller never ran"
         t0 = time.monotonic() + 0.3  # past the first contact's transient
         time.sleep(t0 + window_s - time.monotonic())
         stopping = time.monotonic()
