@@ -32,9 +32,13 @@ HISTORY = [
 TRACKER = [r"\bissues?\s+#?\d+", r"(?<![\w&])#\d{1,5}\b"]
 
 # A command that makes figures: a vbt command or a benchmark script, named in backticks.
-COMMAND = re.compile(r"`(?:\.venv/bin/)?(?:vbt [a-z]|python3? [^`]*benchmarks/\w+\.py|benchmarks/\w+\.py|nice )")
+COMMAND = re.compile(
+    r"`(?:\.venv/bin/)?(?:vbt [a-z]|python3? [^`]*benchmarks/\w+\.py|benchmarks/\w+\.py|nice )"
+)
 # A cell that is a figure: a number, with a spread, a range, a unit or a fraction, and nothing else.
-FIGURE_CELL = re.compile(r"^\*{0,2}-?\d+(\.\d+)?(e-?\d+)?( ?(±|–|-|/|to) ?-?\d+(\.\d+)?(e-?\d+)?)*( ?%)?\*{0,2}$")
+FIGURE_CELL = re.compile(
+    r"^\*{0,2}-?\d+(\.\d+)?(e-?\d+)?( ?(±|–|-|/|to) ?-?\d+(\.\d+)?(e-?\d+)?)*( ?%)?\*{0,2}$"
+)
 
 
 def documents() -> list[Path]:
@@ -51,7 +55,11 @@ def tables(text: str) -> list[tuple[int, list[list[str]]]]:
     lines = text.splitlines()
     found, i = [], 0
     while i < len(lines):
-        if lines[i].lstrip().startswith("|") and i + 1 < len(lines) and re.match(r"^\s*\|[-| :]+\|\s*$", lines[i + 1]):
+        if (
+            lines[i].lstrip().startswith("|")
+            and i + 1 < len(lines)
+            and re.match(r"^\s*\|[-| :]+\|\s*$", lines[i + 1])
+        ):
             start, i = i, i + 2
             rows = []
             while i < len(lines) and lines[i].lstrip().startswith("|"):
@@ -65,7 +73,11 @@ def tables(text: str) -> list[tuple[int, list[list[str]]]]:
 
 def figure_tables(text: str) -> list[tuple[int, list[list[str]]]]:
     """Tables of measured figures: a body row with two or more cells that are numbers alone."""
-    return [(start, rows) for start, rows in tables(text) if any(sum(bool(FIGURE_CELL.match(c)) for c in row) >= 2 for row in rows)]
+    return [
+        (start, rows)
+        for start, rows in tables(text)
+        if any(sum(bool(FIGURE_CELL.match(c)) for c in row) >= 2 for row in rows)
+    ]
 
 
 def context(text: str, line: int) -> str:
@@ -88,8 +100,10 @@ def test_no_document_tells_development_history_or_cites_the_tracker(path: Path) 
 @pytest.mark.parametrize("path", documents(), ids=lambda p: str(p.relative_to(ROOT)))
 def test_each_figure_table_names_the_command_that_made_it(path: Path) -> None:
     text = path.read_text()
-    for start, rows in figure_tables(text):
-        assert COMMAND.search(context(text, start)), f"{path.name}, line {start + 1}: a table of figures without its command"
+    for start, _rows in figure_tables(text):
+        assert COMMAND.search(context(text, start)), (
+            f"{path.name}, line {start + 1}: a table of figures without its command"
+        )
 
 
 def test_the_checks_catch_what_they_are_for() -> None:
@@ -123,8 +137,9 @@ def test_the_readme_is_a_short_guide_with_its_two_set_up_commands() -> None:
 
 def test_the_readmes_results_are_the_generated_ones() -> None:
     text, results = README.read_text(), RESULTS.read_text()
-    assert "`vbt experiments`" in results.split("\n## ")[0], "docs/results.md names the command that wrote it"
-    (start, rows), *_ = [t for t in figure_tables(text)]
+    # Each block of docs/results.md stands under the header of the command that wrote it.
+    assert results.count("*Written by `vbt experiments") >= 2, "docs/results.md without its generated headers"
+    (_, rows), *_ = figure_tables(text)
     checked = 0
     for row in rows:
         if "paper" in " ".join(row):
@@ -138,7 +153,9 @@ def test_the_readmes_results_are_the_generated_ones() -> None:
 
 def test_every_page_the_readme_names_exists() -> None:
     named = set(re.findall(r"`(docs/[\w-]+\.md|CHANGELOG\.md)`", README.read_text()))
-    assert named and all((ROOT / n).is_file() for n in named), sorted(n for n in named if not (ROOT / n).is_file())
+    assert named and all((ROOT / n).is_file() for n in named), sorted(
+        n for n in named if not (ROOT / n).is_file()
+    )
 
 
 def test_the_design_notes_are_short_and_every_section_cited_exists() -> None:
@@ -149,4 +166,6 @@ def test_the_design_notes_are_short_and_every_section_cited_exists() -> None:
     for path in [*ROOT.glob("*.md"), *(ROOT / "docs").glob("*.md"), *ROOT.glob("[sbtc]*/**/*.py")]:
         found = re.findall(r'design\.md`?,?\s+"([^"]+)"', path.read_text())
         cited |= {(path.name, re.sub(r"\s*\n\s*#?\s*", " ", s)) for s in found}  # wrapped, in comments too
-    assert cited and not {c for c in cited if c[1] not in headings}, sorted(c for c in cited if c[1] not in headings)
+    assert cited and not {c for c in cited if c[1] not in headings}, sorted(
+        c for c in cited if c[1] not in headings
+    )

@@ -35,7 +35,9 @@ def test_each_model_has_its_block_under_its_command_and_the_rest_of_the_page_sta
 
     # Rerun: the measured block is replaced where it stands, the white one kept byte for byte.
     before_white = text[text.index("<!-- BEGIN experiments-white") :]
-    write_page(results(tmp_path, TABLE.replace("0.090", "0.095")), page, "measured", "vbt experiments --write")
+    write_page(
+        results(tmp_path, TABLE.replace("0.090", "0.095")), page, "measured", "vbt experiments --write"
+    )
     again = page.read_text()
     assert "0.095" in again and "0.090" not in again
     assert again.endswith(before_white)

@@ -290,7 +290,8 @@ def test_a_fresh_segmenter_and_estimator_run_on_the_replay(
         def initialized_estimate() -> bool:  # the segmenter's and the estimator's work, however slow
             got.extend(collector.take())
             return any(
-                g.stream == "estimator/estimate" and decode(FeatureEstimate, g.payload).initialized for g in got
+                g.stream == "estimator/estimate" and decode(FeatureEstimate, g.payload).initialized
+                for g in got
             )
 
         assert wait_until(initialized_estimate, 30.0), "no estimate built on the replayed frames"
