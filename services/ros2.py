@@ -165,8 +165,8 @@ def access_keys(graph: GraphConfig) -> dict[str, list[str]]:
     """The key expressions the ros2 service uses, by what it does with them, for a router's access
     control: ``put`` (its topics), ``liveliness`` (its tokens), ``queryable`` (the stop and resume
     services, which an operator's ROS 2 machine queries) and ``query`` (what it asks the graph:
-    the controller's stop and resume, every service's health)."""
-    from services.tools.operator import LATCH_HOLDER, OPERATOR_REQUESTS
+    the bridge's and the controller's stop and resume, every service's health)."""
+    from services.tools.operator import OPERATOR_REQUESTS, STOP_ORDER
     from shared.bus import request_key, robot_pattern
 
     config = graph.ros2
@@ -184,7 +184,7 @@ def access_keys(graph: GraphConfig) -> dict[str, list[str]]:
             else []
         ),
         "query": [
-            *(request_key(graph.robot, LATCH_HOLDER, n) for n in OPERATOR_REQUESTS),
+            *(request_key(graph.robot, service, n) for service in STOP_ORDER for n in OPERATOR_REQUESTS),
             robot_pattern(graph.robot, "*/health"),
         ],
     }

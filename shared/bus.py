@@ -31,7 +31,7 @@ import threading
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar
 
@@ -50,7 +50,7 @@ from shared.messages import (
     encode,
 )
 from shared.pipeline.config import BusConfig, check_robot_name
-from shared.pipeline.node import NS, StreamKind
+from shared.pipeline.node import FUTURE_TOLERANCE_NS, NS, StreamKind
 
 KEY_ROOT = "vbt"
 ALIVE = "alive"  # the key segment of liveliness tokens (so no service may be called that)
@@ -129,6 +129,21 @@ def alive_key(robot: str, service: str) -> str:
 def alive_pattern(robot: str) -> str:
     """Every liveliness token of a robot."""
     return f"{robot_prefix(robot)}/{ALIVE}/*"
+
+
+def session_key(robot: str, service: str, zid: str, epoch: int) -> str:
+    """``vbt/<robot>/alive/<service>/<zid>/<epoch>``: the liveliness token naming the session of a
+    ready service (its Zenoh id, hex) and the epoch of its start; what the headers of its messages
+    say (``Header.sender``, ``Header.epoch``), so that a subscriber knows whom to trust."""
+    check_name(zid, "session id")
+    if not isinstance(epoch, int) or epoch < 0:
+        raise ValueError(f"an epoch is a non-negative integer, got {epoch!r}")
+    return f"{alive_key(robot, service)}/{zid}/{epoch}"
+
+
+def session_pattern(robot: str) -> str:
+    """Every session token of a robot."""
+    return f"{robot_prefix(robot)}/{ALIVE}/*/*/*"
 
 
 def health_key(robot: str, service: str) -> str:
@@ -456,6 +471,9 @@ class Publisher(Generic[M]):
         self.seq = 0
         self.published = 0
         self.rate = RateMeter()
+        # Who publishes (Header.sender, Header.epoch): set by the executor; "" leaves the header's.
+        self.sender = ""
+        self.epoch = 0
         self._publisher = session.declare_publisher(key, priority=priority, congestion_control=congestion)
 
     @property
@@ -478,6 +496,8 @@ class Publisher(Generic[M]):
             raise TypeError(f"{self.key} carries {self.message.__name__}, not {type(message).__name__}")
         # As the simulated executor does: the publisher numbers the stream, in the message itself.
         message.header.seq = self.seq
+        if self.sender:
+            message.header.sender, message.header.epoch = self.sender, self.epoch
         payload = encode(message)
         self._publisher.put(payload)
         self.seq += 1
@@ -497,6 +517,7 @@ class RawSample:
     key: str
     payload: bytes
     received_ns: int  # wall clock at arrival
+    oversize: int = 0  # the size of a payload over the cap [bytes], dropped unread (payload b"")
 
 
 class SampleQueue:
@@ -573,10 +594,14 @@ class RawSubscriber:
         maxlen: int = 1024,
         condition: threading.Condition | None = None,
         notify_at: int = 1,
+        max_bytes: int | None = None,
     ) -> None:
         self.key_expr = key_expr
         self.queue = SampleQueue(maxlen, condition, notify_at=notify_at)
         self.callback = callback
+        # A payload over this many bytes is counted and dropped before it is copied or decoded.
+        self.max_bytes = max_bytes
+        self.oversize = 0
         self.callback_errors = 0
         self.last_error: str | None = None
         self._log = OnceLog()
@@ -587,7 +612,13 @@ class RawSubscriber:
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 return  # publishers here never delete
-            item = RawSample(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            size = len(sample.payload)
+            if self.max_bytes is not None and size > self.max_bytes:
+                # Not copied: the reader is told of it (a marker in the queue), rejects and counts it.
+                self.oversize += 1
+                item = RawSample(str(sample.key_expr), b"", time.time_ns(), oversize=size)
+            else:
+                item = RawSample(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
             if self.callback is None:
                 self.queue.push(item)
             else:
@@ -621,12 +652,15 @@ class Subscriber(Generic[M]):
         *,
         maxlen: int = 16,
         condition: threading.Condition | None = None,
+        max_bytes: int | None = None,
     ) -> None:
         self.key = key
         self.message = message
         self.rejected = 0
         self.last_rejection: str | None = None
-        self._raw = RawSubscriber(session, key, maxlen=maxlen, condition=condition)
+        self._raw = RawSubscriber(
+            session, key, maxlen=maxlen, condition=condition, max_bytes=max_bytes or message.max_bytes
+        )
         self.queue = self._raw.queue
 
     @property
@@ -641,8 +675,18 @@ class Subscriber(Generic[M]):
     def callback_errors(self) -> int:
         return self._raw.callback_errors
 
-    def decode(self, payload: bytes) -> M:
-        """The message in ``payload``; MessageError (counted as a rejection) if it is not one."""
+    @property
+    def oversize(self) -> int:
+        """Payloads over the size cap, dropped unread."""
+        return self._raw.oversize
+
+    def decode(self, payload: bytes, oversize: int = 0) -> M:
+        """The message in ``payload``; MessageError (counted as a rejection) if it is not one
+        (``oversize``: the size of a payload the cap dropped)."""
+        if oversize:
+            self.rejected += 1
+            self.last_rejection = f"payload of {oversize} bytes, over the cap of {self._raw.max_bytes}"
+            raise MessageError(self.last_rejection)
         try:
             return decode(self.message, payload)
         except MessageError as error:
@@ -660,7 +704,7 @@ class Subscriber(Generic[M]):
             if item is None:
                 return None
             with contextlib.suppress(MessageError):
-                return self.decode(item.payload)
+                return self.decode(item.payload, item.oversize)
 
     def close(self) -> None:
         self._raw.close()
@@ -724,6 +768,95 @@ class AliveWatcher:
         wanted = set(services)
         with self.condition:
             return self.condition.wait_for(lambda: wanted <= self._alive, timeout_s)
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._subscriber.undeclare()
+
+
+def untrusted_sender(service: str, live: Mapping[str, int], header: Header) -> tuple[str, str] | None:
+    """Why a message said to be from ``service`` is not taken (reason, text), given the service's
+    live sessions (zid -> epoch); None if it comes from the one live session, in its epoch."""
+    if not live:
+        return "no_session", f"no live session of {service!r}: whom to trust is unknown"
+    if len(live) > 1:
+        return "sender", f"{len(live)} live sessions of {service!r}: whom to trust is unknown"
+    ((zid, epoch),) = live.items()
+    if header.sender != zid:
+        return "sender", f"sent by {header.sender[:32]!r}, not by {service!r} ({zid})"
+    if header.epoch != epoch:
+        return "epoch", f"epoch {header.epoch} of {service!r}, whose session's is {epoch}"
+    return None
+
+
+def input_problem(
+    service: str, live: Mapping[str, int], header: Header, now_ns: int
+) -> tuple[str, str] | None:
+    """Why an input said to be from ``service`` is refused (reason, text), or None: it comes from
+    the service's one live session, in its epoch, stamped at most FUTURE_TOLERANCE_NS ahead of
+    ``now_ns`` (the receiver's clock). What every executor's input and the supervisor check."""
+    why = untrusted_sender(service, live, header)
+    if why is None and header.stamp_ns > now_ns + FUTURE_TOLERANCE_NS:
+        why = "future_stamp", f"stamped {(header.stamp_ns - now_ns) / NS:.3g} s ahead of this clock"
+    return why
+
+
+class SequenceCheck:
+    """Per stream: the numbers of one sender's session must increase (a replay, or a message
+    overtaken by a later one, is refused). A new session or epoch starts afresh."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, tuple[str, int, int]] = {}  # stream -> (sender, epoch, seq)
+
+    def problem(self, stream: str, header: Header) -> tuple[str, str] | None:
+        last = self._last.get(stream)
+        if last is not None and last[:2] == (header.sender, header.epoch) and header.seq <= last[2]:
+            return "sequence", f"number {header.seq} after {last[2]}: a replay or out of order"
+        return None
+
+    def admit(self, stream: str, header: Header) -> None:
+        self._last[stream] = (header.sender, header.epoch, header.seq)
+
+
+class SessionWatcher:
+    """The sessions of a robot's ready services, from their session tokens (:func:`session_key`):
+    service -> {zid: epoch}, kept current from Zenoh's threads; ``condition`` is notified at each
+    change. A malformed token is ignored (counted)."""
+
+    def __init__(
+        self, session: zenoh.Session, robot: str, condition: threading.Condition | None = None
+    ) -> None:
+        self.condition = condition if condition is not None else threading.Condition()
+        self.changes = 0
+        self.malformed = 0
+        self._sessions: dict[str, dict[str, int]] = {}
+        self._subscriber = session.liveliness().declare_subscriber(
+            session_pattern(robot), self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            service, zid, epoch_text = str(sample.key_expr).rsplit("/", 3)[-3:]
+            if not epoch_text.isdigit() or len(epoch_text) > 19:
+                with self.condition:
+                    self.malformed += 1
+                return
+            with self.condition:
+                live = self._sessions.setdefault(service, {})
+                if sample.kind == zenoh.SampleKind.PUT:
+                    live[zid] = int(epoch_text)
+                else:
+                    live.pop(zid, None)
+                self.changes += 1
+                self.condition.notify_all()
+        except BaseException:  # on a Zenoh thread: nothing may escape
+            with contextlib.suppress(BaseException):
+                self.malformed += 1
+
+    def sessions(self, service: str) -> dict[str, int]:
+        """The live sessions of ``service``: zid -> epoch (one, normally)."""
+        with self.condition:
+            return dict(self._sessions.get(service, {}))
 
     def close(self) -> None:
         with contextlib.suppress(zenoh.ZError):

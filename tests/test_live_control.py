@@ -67,8 +67,13 @@ def test_stop_and_resume_from_the_live_view(
     data.update(robot=robot, bus=bus.model_dump(mode="json"), nodes=[*data["nodes"], "logger"])
     data["logger"].update(foxglove_port=0, views=True)
     graph = GraphConfig.model_validate(data)
-    controller, logger = build_node("controller", graph), build_logger(graph)
-    with running([controller, logger], robot, bus, ["controller", "logger"], tool=tool):
+    bridge, controller, logger = (
+        build_node("bridge", graph),
+        build_node("controller", graph),
+        build_logger(graph),
+    )
+    services = ["bridge", "controller", "logger"]
+    with running([bridge, controller, logger], robot, bus, services, tool=tool):
         ws = WebSocket(logger.live_port)
         try:
             info = next_op(ws, "serverInfo")
@@ -81,6 +86,7 @@ def test_stop_and_resume_from_the_live_view(
             health = query_health(tool, robot, "controller", timeout_s=2.0)
             assert health is not None and health.details["safety"] == "stopped"
             assert health.details["reason"] == "operator"
+            assert bridge.latch.latched and bridge.latch.reason == "operator"  # the arm stopped at once
             # A resume: the controller says what blocks it (no contact since the stop), as vbt resume.
             kind, answer = call(ws, ids[f"/{robot}/resume"], 2, b"{}")
             assert kind == 0 and not answer["success"] and "not resumed" in answer["message"], answer

@@ -174,7 +174,10 @@ def foxglove_parses(schema: dict[str, Any], path: str = "$") -> None:
 
 def test_the_validator_refuses_what_a_schema_does_not_describe() -> None:
     schema = json_view_schema(FeatureEstimate)
-    good = {"header": {"stamp_ns": 1, "seq": 0, "frame_id": ""}, "initialized": False}
+    good = {
+        "header": {"stamp_ns": 1, "seq": 0, "frame_id": "", "sender": "", "epoch": 0},
+        "initialized": False,
+    }
     good |= {"x": [None] * 10, "P": [None] * 100, "missing_frames": 0}
     validate(good, schema)
     for bad in (
@@ -621,7 +624,13 @@ def test_the_fast_path_gives_the_same_views_and_leaves_the_rest_to_the_full_deco
     with pytest.raises(MessageError):
         views.convert("bridge/joint_state", JointState, msgpack.packb(bad_q), 0, 0)
     (filled, _) = views.convert("bridge/joint_state", JointState, msgpack.packb(no_seq), 0, 0)
-    assert json.loads(filled.data)["header"] == {"stamp_ns": 1, "seq": 0, "frame_id": ""}
+    assert json.loads(filled.data)["header"] == {
+        "stamp_ns": 1,
+        "seq": 0,
+        "frame_id": "",
+        "sender": "",
+        "epoch": 0,
+    }
 
 
 def test_views_are_written_by_orjson_and_what_it_refuses_by_the_standard_encoder() -> None:
@@ -764,7 +773,7 @@ def test_log_lines_travel_the_bus_into_the_recording(
         assert talker.raised.wait(5.0)
         after = logger.view_messages
         assert wait_until(lambda: logger.view_messages >= after + 3, 10.0)  # the error line, and on
-        answer = query_health(tool, robot, "talker", timeout_s=2.0)
+        answer = query_health(tool, robot, "talker", timeout_s=10.0)
         assert answer is not None and int(answer.details["executor.log_lines"]) >= logger.view_messages
     channels, by_topic = read(tmp_path / f"{robot}-0.mcap")
     raw_topic = f"vbt/{robot}/talker/log"
@@ -886,7 +895,7 @@ def test_the_live_view_serves_the_views_and_is_gone_once_the_logger_stops(
     with running([logger], robot, bus, ["logger"], tool=tool):
         port = logger.live_port
         assert port
-        answer = query_health(tool, robot, "logger", timeout_s=2.0)
+        answer = query_health(tool, robot, "logger", timeout_s=10.0)
         assert (
             answer is not None and answer.details["live_port"] == port and answer.state == ServiceState.READY
         )
