@@ -86,7 +86,7 @@ def test_stop_and_resume_from_the_live_view(
             health = query_health(tool, robot, "controller", timeout_s=2.0)
             assert health is not None and health.details["safety"] == "stopped"
             assert health.details["reason"] == "operator"
-            assert bridge.latch.latched and bridge.latch.reason == "operator"  # the arm stopped at once
+            assert bridge.latch.latched  # the arm stopped at once
             # A resume: the controller says what blocks it (no contact since the stop), as vbt resume.
             kind, answer = call(ws, ids[f"/{robot}/resume"], 2, b"{}")
             assert kind == 0 and not answer["success"] and "not resumed" in answer["message"], answer

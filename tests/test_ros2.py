@@ -405,6 +405,8 @@ def test_a_plain_zenoh_client_calling_stop_stops_the_arm(
         before = len(statuses)
         ok, response = call_trigger(tool, keys["stop"], 2)
         assert ok and response.success, response
+        bridge = nodes[graph.nodes.index("bridge")]
+        assert bridge.latch.latched  # the arm stopped at once (a latch keeps its first reason)
         assert wait_until(lambda: len(statuses) > before + 5, 20.0)
         # Every status since the stop says STOPPED by the operator (a late estimate on a loaded
         # machine does not replace the reason while the operator's stop holds).
@@ -482,3 +484,19 @@ def test_an_operator_stop_holds_until_an_operator_resume() -> None:
     strict.request_resume(2.5)
     strict.update(2.6, Verdict.OK, 2.6)
     assert strict.running
+
+
+def test_the_bridge_latches_an_operators_stop_and_publishes_it_on_its_next_tick(robot: str) -> None:
+    graph = ros2_graph(robot, BusConfig(), base=FEATURE_GRAPH.name).with_changes(scenario="straight-edge")
+    bridge = build_node("bridge", graph)
+    t0 = 1_000_000_000
+    bridge.start(t0)
+    bridge.on_graph_ready(t0)
+    answer = bridge.on_request("stop", t0 + 1000)
+    # Latched (it keeps its first reason, here no controller bound), the wait for a resume restarted.
+    assert answer["stopped"] and answer["latched"] and bridge.latch.since_ns == t0 + 1000
+    emits = bridge.on_timer(t0 + 8_000_000)
+    applied = [e.message for e in emits if e.stream == "applied_twist"]
+    assert applied and applied[0].reason is AppliedReason.STOPPED and not applied[0].twist.any()
+    later = bridge.on_timer(t0 + 16_000_000)  # published once
+    assert not [e for e in later if e.stream == "applied_twist"]
