@@ -32,6 +32,12 @@ if TYPE_CHECKING:
     from services.graph import GraphConfig
 
 
+# Measurements waiting for the next step: while the joint states are stale no step runs, so the
+# oldest are dropped past this many (about 4 s of frames at 15 Hz, far older than any the
+# delayed update can still use).
+MAX_PENDING_MEASUREMENTS = 64
+
+
 class EstimatorConfig(NodeConfig):
     rate_hz: float = Field(50.0, gt=0.0)
     delayed_update: bool = True  # apply measurements at their capture time (False: at arrival)
@@ -67,12 +73,16 @@ class EstimatorNode(Node):
         self.missing_frames = 0
         self.frames = 0
         self.dropped_future = 0
+        self.dropped_pending = 0  # the oldest waiting measurements, dropped past the bound
         self.init_failures = 0
 
     def on_input(self, port: str, message: Any, now_ns: int) -> Emits:
         if port == "joint_state":
             self.joint_state = message
         else:
+            if len(self.pending) >= MAX_PENDING_MEASUREMENTS:
+                del self.pending[0]
+                self.dropped_pending += 1
             self.pending.append(message)
         return []
 
@@ -163,6 +173,8 @@ class EstimatorNode(Node):
             "frames": self.frames,
             "missing_frames": self.missing_frames,
             "dropped_future": self.dropped_future,
+            "dropped_pending": self.dropped_pending,
+            "pending": len(self.pending),
             "init_failures": self.init_failures,
             **{f"updates_{k}": v for k, v in counts.items()},
         }

@@ -353,10 +353,17 @@ class LoggerNode(Node):
         try:
             return self._views.convert(stream, self._model(stream), payload, publish_time_ns, seq)
         except MessageError as error:  # not a valid message: recorded raw, as it travelled
-            self.view_failures += 1
-            if self.view_failures == 1:
-                self.report_error(f"no view of {stream}: {error}")
+            self._view_failed(stream, str(error))
+        except Exception as error:
+            # A valid message the view cannot show (a stamp past 2106 overflows Foxglove's uint32
+            # seconds, or any bug of a view): its raw message is recorded all the same.
+            self._view_failed(stream, f"{type(error).__name__}: {error}")
         return []
+
+    def _view_failed(self, stream: str, why: str) -> None:
+        self.view_failures += 1
+        if self.view_failures == 1:
+            self.report_error(f"no view of {stream}: {why}")
 
     def _send_live(self, views: list[ViewMessage], log_time_ns: int) -> None:
         assert self._live is not None

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from services.tools.report_sanity import Skipped, sane_messages, warning_lines
 from shared.messages import (
     AppliedTwist,
     ContourMeasurement,
@@ -273,6 +274,8 @@ class Run:
     t0_ns: int
     t_end_s: float
     rejected: int = 0  # payloads that did not decode as their channel's model
+    # Decoded messages left out as implausible (non-finite, absurd values or stamps), per stream.
+    skipped: dict[str, Skipped] = field(default_factory=dict)
     truth: str = "none"  # "referee report", "referee status" or "none"
     report: TrialReport | None = None
     contour: np.ndarray | None = None  # (N, 3) in B
@@ -312,6 +315,7 @@ def build_run(label: str, files: list[RecordingFile]) -> Run:
         for name, messages in file.streams.items():
             streams.setdefault(name, []).extend(messages)
     rejected = 0
+    skipped: dict[str, Skipped] = {}
 
     def take(schema: str, model: type[Message], prefer: str = "") -> list[Any]:
         nonlocal rejected
@@ -320,7 +324,7 @@ def build_run(label: str, files: list[RecordingFile]) -> Run:
             return []
         decoded, bad = _decoded(streams[name], model)
         rejected += bad
-        return decoded
+        return sane_messages(decoded, skipped.setdefault(name, Skipped()))
 
     status: list[RefereeStatus] = take("RefereeStatus", RefereeStatus, "referee/status")
     reports: list[TrialReport] = take("TrialReport", TrialReport, "referee/report")
@@ -336,6 +340,7 @@ def build_run(label: str, files: list[RecordingFile]) -> Run:
     t0 = _time_zero(status, applied, streams)
     stamps = [m.publish_time for ms in streams.values() for m in ms[-1:]]
     run = Run(label, files, settings, t0, (max(stamps) - t0) / 1e9 if stamps else 0.0, rejected)
+    run.skipped = {n: k for n, k in skipped.items() if k.count}
 
     def t(stamp_ns: int | float) -> float:
         return (stamp_ns - t0) / 1e9
@@ -687,6 +692,8 @@ def run_entry(run: Run) -> dict[str, Any]:
         "messages": sum(s["messages"] for s in streams.values()),
         "sequence_gaps": {n: s["missing"] for n, s in sorted(streams.items()) if s["missing"]},
         "rejected": run.rejected,
+        "skipped": {n: {"messages": k.count, "reasons": k.reasons} for n, k in sorted(run.skipped.items())},
+        "warnings": warning_lines(run.skipped),
         "other_channels": dict(sorted(others.items())),
         "rates_hz": {n: s["rate_hz"] for n, s in sorted(streams.items())},
         "latency_ms": {"capture_to_twist": _percentiles(latency)},
@@ -1277,6 +1284,7 @@ def index_html(summary: dict[str, Any], figures: dict[str, bytes], runs: Sequenc
                     ("duration [s]", entry["duration_s"]),
                     ("messages", entry["messages"]),
                     ("rejected (did not decode)", entry["rejected"]),
+                    ("skipped (implausible values)", sum(k["messages"] for k in entry["skipped"].values())),
                     ("capture to twist median [ms]", latency["median"]),
                     ("capture to twist p99 [ms]", latency["p99"]),
                     ("contour", entry["contour"]),
@@ -1415,6 +1423,9 @@ def write_run_report(
         return failed(f"the report failed: {error}")
     except Exception as error:  # a bug here must not take the run's outputs with it
         return failed(f"the report failed: {type(error).__name__}: {error}")
+    for run in report.summary["runs"]:
+        for line in run["warnings"]:
+            (log or print)(f"report: warning: {run['label']}: {line}")
     (log or print)(f"report in {report.index}")
     return True
 
@@ -1427,6 +1438,9 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"vbt report: {error}", file=sys.stderr)
         return 2
     runs = report.summary["runs"]
+    for run in runs:
+        for line in run["warnings"]:
+            print(f"vbt report: warning: {run['label']}: {line}", file=sys.stderr)
     print(f"{len(runs)} run(s), {sum(r['messages'] for r in runs)} messages; report in {report.index}")
     for t in report.summary["trials"]:
         rmse = ", ".join(f"{k} {_fmt(v)}" for k, v in (t.get("rmse") or {}).items())
