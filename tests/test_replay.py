@@ -204,7 +204,8 @@ def test_replay_is_byte_identical_in_order_and_on_time(
     span_s = (sent[-1].log_time_ns - sent[0].log_time_ns) / 1e9
     assert span_s == pytest.approx(FEATURE_SPAN_S, abs=0.05) and len(sent) > 500
     config = tool_graph(bus, tmp_path)
-    assert main(["replay", str(feature_recording), "--config", str(config), "--robot", robot, *args]) == 0
+    argv = ["replay", str(feature_recording), "--config", str(config), "--robot", robot, "--allow-commands"]
+    assert main([*argv, *args]) == 0
     got = settle(collector, len(sent))
     check_replayed(got, sent, rate)
     lasted = got[-1].t - got[0].t
@@ -219,7 +220,16 @@ def test_keys_select_by_shorthand_and_by_key_expression(
 ) -> None:
     sent = recorded(feature_recording)
     config = tool_graph(bus, tmp_path)
-    argv = ["replay", str(feature_recording), "--config", str(config), "--robot", robot, "--max"]
+    argv = [
+        "replay",
+        str(feature_recording),
+        "--config",
+        str(config),
+        "--robot",
+        robot,
+        "--max",
+        "--allow-commands",
+    ]
     assert main([*argv, "--keys", "bridge/*", f"vbt/{robot}/**/twist"]) == 0
     wanted = [
         s for s in sent if s.stream in ("bridge/joint_state", "bridge/applied_twist", "controller/twist")
@@ -436,6 +446,8 @@ def test_ctrl_c_ends_a_looping_replay_within_a_second(
         (["RECORDING", "--rate", "nan"], "--rate must be a positive number"),
         (["RECORDING", "--rate", "2", "--restamp"], "--restamp needs --rate 1"),
         (["RECORDING", "--keys", "sensor/frame"], "matches no recorded key"),
+        (["RECORDING", "--keys", "controller/twist"], "selects command keys"),
+        (["RECORDING", "--rerun", "estimator", "--out", "OUT", "--allow-commands"], "belong to the live"),
         (["RECORDING", "--keys", "a//b"], "is no key expression"),
         (["RECORDING", "--robot", "Not A Name"], "a robot name is"),
     ],
@@ -459,3 +471,65 @@ def test_bad_input_is_a_clear_error_with_status_2(
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not out.exists()
+
+
+# --- commands: never beside a bridge ------------------------------------------------------------------
+
+COMMAND_STREAMS = ("controller/twist", "controller/safety")
+
+
+def test_replay_leaves_out_the_command_keys_unless_allowed(
+    feature_recording: Path,
+    bus: BusConfig,
+    collector: Collector,
+    robot: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    sent = recorded(feature_recording)
+    assert {s.stream for s in sent} >= set(COMMAND_STREAMS)
+    config = tool_graph(bus, tmp_path)
+    assert main(["replay", str(feature_recording), "--config", str(config), "--robot", robot, "--max"]) == 0
+    wanted = [s for s in sent if s.stream not in COMMAND_STREAMS]
+    got = settle(collector, len(wanted))
+    check_replayed(got, wanted, None)
+    assert "command keys left out" in capsys.readouterr().err
+
+
+def test_command_keys_are_refused_beside_a_live_bridge(
+    feature_recording: Path,
+    bus: BusConfig,
+    tool: zenoh.Session,
+    collector: Collector,
+    robot: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from shared.bus import alive_key
+
+    config = tool_graph(bus, tmp_path)
+    argv = ["replay", str(feature_recording), "--config", str(config), "--robot", robot, "--allow-commands"]
+    token = tool.liveliness().declare_token(alive_key(robot, "bridge"))  # what a live bridge holds
+    try:
+        assert main([*argv, "--max"]) == 2
+    finally:
+        token.undeclare()
+    assert "a bridge of robot" in capsys.readouterr().err
+    time.sleep(0.3)
+    assert collector.take() == []  # refused before the first message
+
+    # A bridge that comes up during the replay stops it before its next command.
+    result: list[int] = []
+    replay = threading.Thread(target=lambda: result.append(main([*argv, "--loop"])))
+    replay.start()
+    try:
+        assert wait_until(lambda: any(g.stream == "controller/twist" for g in collector.items), 30.0)
+        token = tool.liveliness().declare_token(alive_key(robot, "bridge"))
+        up = time.monotonic()
+        replay.join(10.0)
+        assert not replay.is_alive() and result == [2]
+    finally:
+        token.undeclare()
+    # Nothing commanded once the token could have been seen (Zenoh delivers it within milliseconds).
+    late = [g for g in collector.take() if g.stream in COMMAND_STREAMS and g.t > up + 0.5]
+    assert late == []

@@ -19,6 +19,10 @@ The rest of the pipeline runs on the replay live, for example:
     vbt replay runs/up-s-shape-vbt-mpc/sim-0.mcap --keys sensor/frame bridge/joint_state \\
         bridge/applied_twist --restamp
 
+Commands: the keys that move an arm (the controller's twist and safety, a resume) are left out
+unless ``--allow-commands``, and even then the replay refuses to start, or stops, while a bridge
+of the robot is alive on the bus (services/tools/replay_guard.py).
+
 Replay only the streams of services that do not run (the live ones publish their own; the
 command warns when a replayed key belongs to a service that is alive). Stamps: a payload keeps its
 recorded stamps, which the segmenter carries through as they are; but the estimator and the
@@ -70,6 +74,7 @@ if TYPE_CHECKING:
     import zenoh
 
     from services.graph import GraphConfig
+    from shared.bus import AliveWatcher
     from shared.messages import ContourMeasurement, FeatureEstimate, Message
     from shared.pipeline.node import Emit, Node, StreamKind
 
@@ -350,12 +355,23 @@ def replay_live(
     shift_stamps: bool = False,
     stop: threading.Event | None = None,
     say: Callable[[str], None] | None = None,
+    allow_commands: bool = False,
 ) -> ReplayStats:
     """Publish the recording on the bus (see the module docstring); ``rate`` None: ``--max``.
-    BusError when the bus cannot be joined."""
+    The command keys (services/tools/replay_guard.py) only with ``allow_commands``, and never
+    while a bridge of ``robot`` is alive (CommandReplayError). BusError when the bus cannot be
+    joined."""
     import zenoh
 
-    from shared.bus import STREAM_QOS, alive_services, describe_session, open_session, parse_data_key
+    from services.tools.replay_guard import command_topics, refuse_beside_bridge
+    from shared.bus import (
+        STREAM_QOS,
+        AliveWatcher,
+        alive_services,
+        describe_session,
+        open_session,
+        parse_data_key,
+    )
     from shared.pipeline.node import StreamKind
 
     say = say or (lambda text: print(text, file=sys.stderr, flush=True))
@@ -381,6 +397,19 @@ def replay_live(
                 f"{', '.join(sorted(out_keys.values()))}"
             )
         out_keys = {t: k for t, k in out_keys.items() if any(p.includes(k) for p in patterns)}
+    commands = command_topics(info.topics) & set(out_keys)
+    if commands and not allow_commands:
+        listed = ", ".join(sorted(out_keys[t] for t in commands))
+        if keys:
+            raise ReplayError(
+                f"--keys selects command keys ({listed}): they move the arm; --allow-commands replays "
+                "them (never beside a live bridge)"
+            )
+        say(f"command keys left out (--allow-commands replays them): {listed}")
+        out_keys = {t: k for t, k in out_keys.items() if t not in commands}
+        commands = set()
+        if not out_keys:
+            raise ReplayError(f"{info.path}: the recording holds only command keys")
     kinds = stream_kinds()
     stats = ReplayStats()
     say(f"joining the bus as a {describe_session(graph.bus, 'tool')}")
@@ -397,6 +426,9 @@ def replay_live(
             )
         # A live service publishes its own streams: replaying them beside it doubles them.
         live = alive_services(session, robot, 0.5)
+        if commands:
+            refuse_beside_bridge(live, robot)
+        watcher = AliveWatcher(session, robot) if commands else None
         doubled = sorted(k for k in out_keys.values() if (p := parse_data_key(k)) and p[1] in live)
         if info.skipped_topics:
             say(f"not bus traffic, left out: {', '.join(info.skipped_topics)}")
@@ -414,11 +446,15 @@ def replay_live(
             while not stopped.is_set():
                 # Closed at once when stopped early: the file is not held open until collected.
                 with contextlib.closing(messages(list(out_keys))) as recorded:
-                    _replay_pass(recorded, publishers, rate, shift_stamps, stats, stopped)
+                    _replay_pass(
+                        recorded, publishers, rate, shift_stamps, stats, stopped, commands, watcher, robot
+                    )
                 stats.passes += 1
                 if not loop:
                     break
         finally:
+            if watcher is not None:
+                watcher.close()
             stats.elapsed_s = time.monotonic() - start
             stats.interrupted = stopped.is_set()
             for publisher in publishers.values():
@@ -436,7 +472,12 @@ def _replay_pass(
     shift_stamps: bool,
     stats: ReplayStats,
     stopped: threading.Event,
+    commands: Collection[str] = (),
+    watcher: AliveWatcher | None = None,
+    robot: str = "",
 ) -> None:
+    from services.tools.replay_guard import refuse_beside_bridge
+
     start = time.monotonic()
     first_log: int | None = None
     offset = 0
@@ -453,6 +494,8 @@ def _replay_pass(
             if remaining > 0 and stopped.wait(remaining):
                 return
         payload = restamp(message.data, offset) if shift_stamps else message.data
+        if watcher is not None and message.topic in commands:
+            refuse_beside_bridge(watcher.alive, robot)  # a bridge that came up since: stop here
         publishers[message.topic].put(payload)
         if due is not None:
             stats.lateness_s.append(time.monotonic() - due)
@@ -934,6 +977,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="shift the stamps so the first message is stamped now (for a live estimator or controller)",
     )
     p.add_argument(
+        "--allow-commands",
+        action="store_true",
+        help="replay the command keys (twist, safety, resume) too; refused while a bridge is alive",
+    )
+    p.add_argument(
         "--rerun",
         default=None,
         metavar="SERVICES",
@@ -962,6 +1010,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 ("--loop", args.loop),
                 ("--robot", args.robot is not None),
                 ("--restamp", args.restamp),
+                ("--allow-commands", args.allow_commands),
             )
             if given
         ]
@@ -981,7 +1030,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
         info, messages = read_recording(args.file)
         graph = load_graph(args.config)
         robot = check_robot_name(args.robot or recorded_robot(info) or graph.robot)
-        stats = replay_live(info, messages, graph, robot, args.keys, rate, args.loop, args.restamp, say=_say)
+        stats = replay_live(
+            info,
+            messages,
+            graph,
+            robot,
+            args.keys,
+            rate,
+            args.loop,
+            args.restamp,
+            say=_say,
+            allow_commands=args.allow_commands,
+        )
     except ValueError as error:  # ReplayError, a bad graph, a bad robot name
         _say(f"vbt replay: {error}")
         return BAD_INPUT
