@@ -20,6 +20,7 @@ optional). Outputs: ``joint_state`` (JointState), ``applied_twist`` (AppliedTwis
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, ClassVar, Literal
@@ -45,7 +46,11 @@ from shared.safety import SafetyMode
 if TYPE_CHECKING:
     from services.graph import GraphConfig
 
-_DEFAULT = TwistBounds()
+# The authors' box (shared.controllers.base.TwistBounds) with v_x within the Gen3's 0.5 m/s: the
+# bridge's box, inside which the graph's vmax holds it tighter still.
+_DEFAULT = TwistBounds((-0.5, *TwistBounds().lower[1:]), (0.5, *TwistBounds().upper[1:]))
+# v_y, v_z [m/s] and w_x, w_y, w_z [rad/s] per m/s of the graph's vmax (services/safety_limits.py).
+DEFAULT_VMAX_MULTIPLES = (3.0, 2.5, 0.0, 25.0, 250.0)
 MIN_KORTEX_RATE_HZ = 100.0  # the Kortex arm's joint states are read on the bridge's timer
 
 
@@ -55,6 +60,8 @@ class BridgeConfig(NodeConfig):
     deadman_s: float = Field(0.1, gt=0.0)  # stop when no command came for this long
     twist_lower: tuple[float, float, float, float, float, float] = _DEFAULT.lower
     twist_upper: tuple[float, float, float, float, float, float] = _DEFAULT.upper
+    # Inside that box: v_x within +-vmax and the other axes within these multiples of vmax.
+    vmax_multiples: tuple[float, float, float, float, float] = DEFAULT_VMAX_MULTIPLES
     arm_rate_hz: float = Field(250.0, ge=250.0)  # the simulated arm's integration rate
     reconnect_s: float = Field(1.0, gt=0.0, le=60.0)  # between tries to reach a lost arm
     kortex: KortexConfig = KortexConfig()  # arm = "kortex" only
@@ -64,6 +71,13 @@ class BridgeConfig(NodeConfig):
     def _bounds(cls, upper: tuple[float, ...], info) -> tuple[float, ...]:
         TwistBounds(info.data.get("twist_lower", _DEFAULT.lower), upper)  # raises if inconsistent
         return upper
+
+    @field_validator("vmax_multiples")
+    @classmethod
+    def _multiples(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if not all(math.isfinite(m) and m >= 0.0 for m in value):
+            raise ValueError(f"vmax_multiples must be finite and >= 0, got {list(value)}")
+        return value
 
     @model_validator(mode="after")
     def _kortex(self) -> BridgeConfig:
@@ -92,10 +106,10 @@ class BridgeNode(Node):
         "applied_twist": Output(AppliedTwist, StreamKind.STATE),
     }
 
-    def __init__(self, config: BridgeConfig, arm: Arm) -> None:
+    def __init__(self, config: BridgeConfig, arm: Arm, bounds: TwistBounds | None = None) -> None:
         super().__init__(config.rate_hz, config.inputs)
         self.config = config
-        self.bounds = config.bounds
+        self.bounds = config.bounds if bounds is None else bounds  # the graph's: safety_limits.task_bounds
         self.arm = arm
         self.running = False  # the graph is ready: commands move the arm
         self.moving = False  # the arm holds a non-zero twist
@@ -322,12 +336,13 @@ def kortex_arm(graph: GraphConfig) -> Arm:
     clear line before the bus is even joined) or, with ``client = "fake"``, the fake one, at the
     trial's start if the graph has a [simulation], on the bridge's own clock (simulated time
     in `vbt run`, the wall clock over Zenoh)."""
+    from services.safety_limits import task_bounds
     from shared.devices.kortex import KortexArm, load_kortex_api
 
     k = graph.bridge.kortex
     if k.client == "kortex_api":
         load_kortex_api()  # KortexUnavailableError (a ValueError: `vbt service` exits 2)
-        return KortexArm(k, graph.bridge.bounds, load_kortex_api)
+        return KortexArm(k, task_bounds(graph), load_kortex_api)
     from shared.sim.fake_kortex import FakeGen3
 
     q0 = np.radians(FAKE_HOME_Q_DEG)
@@ -347,7 +362,7 @@ def kortex_arm(graph: GraphConfig) -> Arm:
         now[0] = max(now[0], t)
 
     fake = FakeGen3.at(q0, k.T_FT, clock=lambda: now[0], username=k.username, password=k.resolved_password())
-    return KortexArm(k, graph.bridge.bounds, fake.api, on_time=tell)
+    return KortexArm(k, task_bounds(graph), fake.api, on_time=tell)
 
 
 # The arms a graph may name (bridge.arm).
@@ -355,8 +370,10 @@ ARMS: dict[str, Callable[[GraphConfig], Arm]] = {"sim": sim_arm, "kortex": korte
 
 
 def build(graph: GraphConfig) -> BridgeNode:
-    """The bridge of a graph, with the arm ``bridge.arm`` names."""
-    return BridgeNode(graph.bridge, ARMS[graph.bridge.arm](graph))
+    """The bridge of a graph, with the arm ``bridge.arm`` names, held to the task's bounds."""
+    from services.safety_limits import task_bounds
+
+    return BridgeNode(graph.bridge, ARMS[graph.bridge.arm](graph), task_bounds(graph))
 
 
 def main(graph: GraphConfig) -> None:

@@ -73,6 +73,9 @@ class SimulationConfig(Strict):
 class GraphConfig(Strict):
     robot: str = "sim"
     nodes: list[str]
+    # Lets settings past the sane limits of services/safety_limits.py through (reported in the
+    # log and the summary); never on a real robot.
+    unsafe_override: bool = False
     bus: BusConfig = BusConfig()
     simulation: SimulationConfig | None = None
     bridge: BridgeConfig = BridgeConfig()
@@ -128,6 +131,13 @@ class GraphConfig(Strict):
             unknown = sorted(set(overrides) - set(cls.inputs))
             if unknown:
                 raise ValueError(f"{name}.inputs: no port {unknown}; its ports are {sorted(cls.inputs)}")
+        return self
+
+    @model_validator(mode="after")
+    def _safety_limits(self) -> GraphConfig:
+        from services import safety_limits
+
+        safety_limits.check(self)  # a ValidationError naming each key past its limit
         return self
 
     # --- what the nodes ask of the graph ----------------------------------------------------------

@@ -36,6 +36,7 @@ from typing import IO, Any
 import numpy as np
 
 from services.graph import DEFAULT_GRAPH, SERVICES, GraphConfig, load_graph
+from services.safety_limits import waived as unsafe_waived
 from services.sensor import command_line_source
 from shared.bus import (
     BusError,
@@ -319,6 +320,8 @@ class Supervisor:
         earlier = set(self.out.glob("*.mcap"))  # an earlier run's recording is not this run's report
         config = self.out / "graph.json"
         config.write_text(self.graph.to_json())
+        for text in unsafe_waived(self.graph):
+            _log(f"warning: unsafe_override: {text}")
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         code = 0
@@ -545,6 +548,7 @@ class Supervisor:
             "services": services,
             "latency_ms": {"capture_to_twist": percentiles(latencies)},
             "safety_stops": stops,
+            "unsafe_override": unsafe_waived(graph),  # the sane limits the graph waived
             "recording": sorted(str(p) for p in self.out.glob("*.mcap")),
             "wall_time_s": round(time.monotonic() - self.t_start, 2),
         }

@@ -383,6 +383,7 @@ def _mean_or_none(values: list[float | None]) -> float | None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from services.safety_limits import waived as unsafe_waived
     from services.tools.figures import write_trial_figures
     from services.tools.report import write_run_report
 
@@ -426,6 +427,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 130
     out.mkdir(parents=True, exist_ok=True)
     summary = summary_json(results)
+    waived = unsafe_waived(graph) if graph is not None else []
+    summary["unsafe_override"] = waived  # the sane limits the graph waived
+    for text in waived:
+        print(f"vbt run: warning: unsafe_override: {text}", file=sys.stderr)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     title = f"{summary['scenario']}, {args.controller}, vmax {summary['vmax'] * 100:.2f} cm/s"
     write_trial_figures(results, results[0].xi_desired, out, title)
