@@ -68,6 +68,9 @@ BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 8.0
 HEALTHY_AFTER_S = 30.0  # a child up this long has its back-off reset
 STOP_WAIT_S = 3.0  # SIGTERM, then this long, then SIGKILL
+HUNG_AFTER_S = 3.0  # a running service whose health has not answered this long is hung: restarted
+STARTUP_HUNG_S = 60.0  # one that never answered since its start (imports, a network to load)
+HEALTH_POLL_S = 1.0  # how often every service's health is asked
 ROUTER = "router"
 FOXGLOVE_PORT = 8765  # the Foxglove app's usual port
 CONFIG_ERROR = 2  # the exit code of a service whose graph section cannot be built
@@ -106,6 +109,9 @@ class Child:
     backoff_s: float = BACKOFF_START_S
     exits: list[int] = field(default_factory=list)
     failed: bool = False  # it cannot run as configured: not restarted
+    last_answer: float | None = None  # when its health last answered (monotonic), since its start
+    hangs: int = 0  # times it was found hung and killed (each then restarted)
+    hung: bool = False  # found hung, killed, not yet restarted
     _reader: threading.Thread | None = None
 
     def start(self) -> None:
@@ -120,6 +126,7 @@ class Child:
         self.pids.append(self.process.pid)
         self.started_at = time.monotonic()
         self.restart_at = None
+        self.last_answer, self.hung = None, False
         assert self.process.stdout is not None
         self._reader = threading.Thread(
             target=_prefix_lines, args=(self.name, self.process.stdout), name=f"log-{self.name}", daemon=True
@@ -161,6 +168,28 @@ class Child:
         _log(f"{self.name} exited ({how}); restarting in {self.backoff_s:.1f} s")
         self.restart_at = now + self.backoff_s
         self.backoff_s = min(2.0 * self.backoff_s, BACKOFF_MAX_S)
+
+    def unanswered_s(self, now: float) -> float:
+        """How long its health has been silent: since the last answer, else since its start."""
+        return now - (self.started_at if self.last_answer is None else self.last_answer)
+
+    def is_hung(self, now: float, hung_after_s: float) -> bool:
+        """Running, yet its health silent for ``hung_after_s`` (``STARTUP_HUNG_S`` before a first
+        answer): stopped (SIGSTOP), deadlocked, or stuck in a handler."""
+        if not self.alive() or self.hung:
+            return False
+        limit = hung_after_s if self.last_answer is not None else max(hung_after_s, STARTUP_HUNG_S)
+        return self.unanswered_s(now) > limit
+
+    def kill_hung(self) -> None:
+        """SIGKILL its group (a stopped process takes no SIGTERM); :meth:`check` then sees the exit
+        and restarts it as it would any that died."""
+        p = self.process
+        if p is None:
+            return
+        self.hangs += 1
+        self.hung = True
+        _signal_group(p.pid, signal.SIGKILL)
 
     def stop(self, wait_s: float = STOP_WAIT_S) -> None:
         """SIGTERM, wait, then SIGKILL the whole process group."""
@@ -302,8 +331,11 @@ class _RouterDownError(Exception):
 class Supervisor:
     """Runs the graph's services as children and watches them (see the module docstring)."""
 
-    def __init__(self, graph: GraphConfig, out: Path, names: Sequence[str]) -> None:
+    def __init__(
+        self, graph: GraphConfig, out: Path, names: Sequence[str], hung_after_s: float = HUNG_AFTER_S
+    ) -> None:
         self.graph = graph
+        self.hung_after_s = hung_after_s
         self.out = out
         self.names = list(names)
         self.watch = BusWatch()
@@ -434,9 +466,10 @@ class Supervisor:
             if report is not None:
                 _log(f"the referee says: {report.end_reason}")
                 return 0
-            if now - last_health >= 2.0:
+            if now - last_health >= HEALTH_POLL_S:
                 last_health = now
                 alive = self._poll_health(session)
+                self._restart_hung(time.monotonic())
                 if not all_alive_logged and set(self.graph.nodes) <= alive:
                     all_alive_logged = True
                     _log(f"every service is up after {now - self.t_start:.1f} s: the run starts")
@@ -457,6 +490,11 @@ class Supervisor:
         except Exception as error:  # the bus is going away: keep what was measured
             _log(f"health query failed: {type(error).__name__}: {error}")
             return set()
+        now = time.monotonic()
+        for name in answers:
+            child = self.children.get(name)
+            if child is not None and child.alive():
+                child.last_answer = now
         with self.watch.lock:
             running = self.watch.run_start_ns is not None and self.watch.report is None
         for name, health in answers.items():
@@ -464,6 +502,15 @@ class Supervisor:
             if running and stream is not None and stream in health.rates_hz and name in self.rates:
                 self.rates[name].append(health.rates_hz[stream])
         return {name for name, health in answers.items() if health.state != ServiceState.STARTING}
+
+    def _restart_hung(self, now: float) -> None:
+        for child in self.children.values():
+            if child.name != ROUTER and child.is_hung(now, self.hung_after_s):
+                _log(
+                    f"{child.name} (pid {child.pid}) is hung: its health has not answered for "
+                    f"{child.unanswered_s(now):.1f} s; killing it"
+                )
+                child.kill_hung()
 
     def _ask_for_report(self, session: Any) -> None:
         """Interrupted: the referee's metrics of the run so far."""
@@ -486,9 +533,12 @@ class Supervisor:
         # On a Zenoh thread: nothing may escape.
         try:
             details: dict[str, float | int | str | bool | None] = {}
+            now = time.monotonic()
             for name, child in list(self.children.items()):
                 details[f"restarts.{name}"] = child.restarts
                 details[f"pid.{name}"] = child.pid
+                details[f"hangs.{name}"] = child.hangs
+                details[f"hung.{name}"] = child.hung or child.is_hung(now, self.hung_after_s)
             health = Health(
                 header=Header(stamp_ns=time.time_ns()),
                 service=SUPERVISOR,
@@ -535,6 +585,7 @@ class Supervisor:
                 "pid": None if child is None else (child.pids[-1] if child.pids else None),
                 "pids": [] if child is None else child.pids,
                 "restarts": 0 if child is None else child.restarts,
+                "hangs": 0 if child is None else child.hangs,  # of the restarts, those for a hang
                 "rate_hz": float(np.median(rates)) if rates else None,
             }
         return {
@@ -641,6 +692,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         default="127.0.0.1",
         help="where the live view listens (0.0.0.0 for a Foxglove app on another machine)",
     )
+    up.add_argument(
+        "--hung-after",
+        type=float,
+        default=HUNG_AFTER_S,
+        metavar="S",
+        help=f"restart a service whose health has not answered this long (default {HUNG_AFTER_S:g} s)",
+    )
     up.set_defaults(func=cmd_up)
 
 
@@ -668,7 +726,9 @@ def cmd_up(args: argparse.Namespace) -> int:
         if args.foxglove is not None:
             graph = with_live_view(graph, args.foxglove, args.foxglove_host)
         names = parse_only(args.only, graph)
+        if not (args.hung_after >= 2 * HEALTH_POLL_S and args.hung_after < 3600):
+            raise ValueError(f"--hung-after must be {2 * HEALTH_POLL_S:g} to 3600 s, got {args.hung_after:g}")
     except ValueError as error:
         print(f"vbt up: {error}", file=sys.stderr)
         return 2
-    return Supervisor(graph, out, names).run()
+    return Supervisor(graph, out, names, args.hung_after).run()

@@ -52,7 +52,7 @@ STARTED = re.compile(r"^\[supervisor\] started (\S+) \(pid (\d+)[;)]")  # a firs
 ALL_UP = "[supervisor] every service is up"
 # What a segmenter gone silent looks like; on two busy cores the estimator may stall first.
 STOP_REASONS = {"stale_measurement", "no_contact", "no_estimate"}
-STATUS_KEYS = {"alive", "pid", "restarts", "health"}
+STATUS_KEYS = {"alive", "hung", "pid", "restarts", "health"}
 
 
 # --- set-up ----------------------------------------------------------------------------------------

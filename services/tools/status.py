@@ -5,7 +5,9 @@ for another graph, e.g. the ``DIR/graph.json`` that `vbt up` writes).
 
 - ``vbt status [--json] [--require NAME ...]``: each service's liveliness and health (its state,
   rates, counts of rejected inputs, latest errors), and, when `vbt up` runs it, its pid and
-  restarts. With ``--json``: ``{"services": {NAME: {"alive", "pid", "restarts", "health"}}}``.
+  restarts; "hung" for one whose liveliness token is up but whose health does not answer (`vbt up`
+  restarts it after ``--hung-after``). With ``--json``:
+  ``{"services": {NAME: {"alive", "hung", "pid", "restarts", "health"}}}``.
   Exit 1 if a ``--require``d service is not alive (docker compose's health checks), or when the
   bus cannot be reached.
 - ``vbt resume``: asks the controller to resume after a safety stop (a real-robot graph resumes
@@ -82,8 +84,12 @@ def collect_status(graph: GraphConfig, timeout_s: float = 1.0) -> dict[str, Any]
     for name in names:
         h = health.get(name)
         restarts = details.get(f"restarts.{name}")
+        # Hung: its token is up (its process and its Zenoh session live) but its health does not
+        # answer (stopped, deadlocked, stuck in a handler), or the supervisor found it so.
+        hung = (name in alive and h is None) or details.get(f"hung.{name}") is True
         services[name] = {
             "alive": name in alive,
+            "hung": hung,
             "pid": h.pid if h is not None else details.get(f"pid.{name}"),
             "restarts": int(restarts) if isinstance(restarts, int | float) else None,
             "health": _health_json(h),
@@ -102,8 +108,9 @@ def _table(status: dict[str, Any]) -> str:
         rejected = sum(h.get("rejected", {}).values()) if h else 0
         errors = h.get("errors", [])
         tail = rates + (f"; {rejected} rejected" if rejected else "") + (f"; {errors[-1]}" if errors else "")
+        state = "hung" if s.get("hung") else h.get("state", "-")
         rows.append(
-            f"{name:<11} {'yes' if s['alive'] else 'NO':<6} {h.get('state', '-'):<9} "
+            f"{name:<11} {'yes' if s['alive'] else 'NO':<6} {state:<9} "
             f"{s['pid'] if s['pid'] is not None else '-':>7} "
             f"{s['restarts'] if s['restarts'] is not None else '-':>8}  {tail}"
         )

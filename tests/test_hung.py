@@ -1,0 +1,71 @@
+"""A hung service under `vbt up`: SIGSTOP one, and `vbt status` says "hung" (its liveliness token
+is up, its health silent), then the supervisor, its health silent past ``--hung-after``, kills and
+restarts it, counting the hang in the summary. Feature level (no torch): six processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+import uuid
+from pathlib import Path
+
+from services.graph import FEATURE_GRAPH, GraphConfig, load_graph
+from services.tools.status import collect_status
+from tests.helpers import free_port
+from tests.test_up import ALL_UP, Setup, Up, assert_nothing_left, read_summary, write_scenario
+
+HUNG_AFTER_S = 4.0
+
+
+def feature_setup(tmp_path: Path, length_m: float) -> Setup:
+    scenario = write_scenario(tmp_path / "edge.toml", length_m)
+    data = load_graph(FEATURE_GRAPH).with_changes(scenario=str(scenario)).model_dump(mode="json")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    data["bus"]["connect"] = [endpoint]
+    data["bus"]["router_listen"] = [endpoint]
+    data["robot"] = robot = f"hung-{uuid.uuid4().hex[:10]}"
+    data["referee"]["max_stop_s"] = 60.0  # the test ends the run itself
+    graph = GraphConfig.model_validate(data)
+    path = tmp_path / "graph.json"
+    path.write_text(graph.to_json())
+    return Setup(path, scenario, tmp_path / "out", port, robot, tuple(graph.nodes))
+
+
+def test_a_stopped_service_is_said_hung_and_restarted(tmp_path: Path) -> None:
+    setup = feature_setup(tmp_path, length_m=0.5)
+    up = Up(setup.up_args("--hung-after", str(HUNG_AFTER_S)), setup.written)
+    try:
+        up.wait_for(ALL_UP, timeout_s=90.0)
+        graph = load_graph(setup.written)
+        stopped = up.started()["controller"][-1]
+        mark = len(up.lines)
+        os.kill(stopped, signal.SIGSTOP)
+        t_stop = time.monotonic()
+        seen_hung = False
+        while not seen_hung and time.monotonic() - t_stop < 30.0:
+            entry = collect_status(graph, 0.5)["services"]["controller"]
+            seen_hung = entry["hung"] is True and entry["health"] is None
+            with up.cond:
+                killed = any("controller exited" in line for line in up.lines[mark:])
+            if killed and not seen_hung:
+                break
+        assert seen_hung, f"status never said hung:\n{up.tail()}"
+        i, _ = up.wait_for("[supervisor] controller (pid", timeout_s=30.0, start=mark)
+        assert "is hung" in up.lines[i] and str(stopped) in up.lines[i]
+        hung_after = time.monotonic() - t_stop
+        assert hung_after >= HUNG_AFTER_S - 1.0, hung_after  # not before its health was silent that long
+        up.wait_for(f"controller exited (signal {signal.SIGKILL.value})", timeout_s=10.0, start=mark)
+        up.wait_for("[supervisor] started controller (pid", timeout_s=30.0, start=mark)
+        up.wait_for("[controller] ready", timeout_s=60.0, start=mark)
+        entry = collect_status(graph, 1.0)["services"]["controller"]
+        assert entry["alive"] and not entry["hung"] and entry["pid"] != stopped and entry["restarts"] == 1
+        up.process.send_signal(signal.SIGTERM)
+        up.finish(timeout_s=60.0)
+    finally:
+        up.cleanup()
+    assert_nothing_left(up, setup.port)
+    services = read_summary(setup)["services"]
+    assert services["controller"]["hangs"] == 1 and services["controller"]["restarts"] == 1
+    assert all(s["hangs"] == 0 for n, s in services.items() if n != "controller"), services
