@@ -115,6 +115,15 @@ def load_kortex_api() -> KortexApi:
             f"here (missing: {missing}); {KORTEX_INSTALL_HINT} (or set bridge.kortex.client = 'fake' "
             "to run on the simulated Gen3)"
         ) from None
+    except Exception as error:
+        # Installed but broken: its wheel pins protobuf 3.5.1, whose import fails on Python 3.10
+        # and later with an AttributeError (collections.MutableMapping), not an ImportError.
+        raise KortexUnavailableError(
+            f"bridge.arm = 'kortex': Kinova's {KORTEX_PACKAGE!r} package is installed but fails to "
+            f"import ({type(error).__name__}: {error}; its wheel pins protobuf 3.5.1, which Python 3.10 "
+            f"and later cannot import); {KORTEX_INSTALL_HINT} (or set bridge.kortex.client = 'fake' "
+            "to run on the simulated Gen3)"
+        ) from None
     return KortexApi(
         TCPTransport=TCPTransport,
         RouterClient=RouterClient,
