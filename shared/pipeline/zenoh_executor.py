@@ -658,10 +658,12 @@ class _Executor:
         details["executor.callback_errors"] = sum(p.subscriber.callback_errors for p in self._ports)
         for port in self._ports:
             details[f"executor.dropped.{port.name}"] = port.subscriber.dropped
+            details[f"executor.queued.{port.name}"] = len(port.subscriber.queue)  # a soak watches these
         if self._log_publisher is not None:
             details["executor.log_lines"] = self._log_publisher.published
         if self._recording is not None:
             # A recorder that falls behind loses the oldest samples: its health must say so.
             details["executor.dropped.recording"] = self._recording.queue.dropped
             details["executor.received.recording"] = self._recording.queue.received
+            details["executor.queued.recording"] = len(self._recording.queue)
         return details
