@@ -129,6 +129,7 @@ def run(
     duration_s: float | None = None,
     sample_s: float | None = None,
     workdir: Path | None = None,
+    port: int | None = None,
 ) -> dict[str, Any]:
     """The soak (see the module docstring): its figures and ``passed``."""
     from services.tools.provenance import machine_info
@@ -137,7 +138,7 @@ def run(
     period = sample_s or (10.0 if long else 2.0)
     with tempfile.TemporaryDirectory(prefix="drill-soak-") as tmp:
         out = Path(workdir or tmp)
-        graph = pipeline_graph(level, out, without=("referee",))
+        graph = pipeline_graph(level, out, without=("referee",), port=port)
         up = UpRun(graph)
         samples: list[dict[str, Any]] = []
         restarts: dict[str, int] = {}
@@ -198,8 +199,9 @@ def main() -> None:
     )
     parser.add_argument("--level", choices=("image", "feature"), default="image")
     parser.add_argument("--duration", type=float, default=None, help="seconds, instead of the default")
+    parser.add_argument("--port", type=int, default=None, help="the router's TCP port (default: a free one)")
     args = parser.parse_args()
-    print(json.dumps(run(args.long, args.level, args.duration)))
+    print(json.dumps(run(args.long, args.level, args.duration, port=args.port)))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,297 @@
+"""Drill (b), process faults: SIGKILL and SIGSTOP of each service under `vbt up`, ``repeats`` times
+each (20 with ``--long``, once without), one fault at a time while the arm moves.
+
+The graph is the shipped one of its level on the hexagon (closed: the run goes on), without the
+referee, with ``resume`` as asked. Everything the bridge applied and the controller commanded is
+watched over the bus; at the end:
+
+- ``out_of_bounds``: applied twists outside the bridge's bounds (services/safety_limits.py);
+- ``stale_motion``: non-zero applied twists whose command was built on a measurement older than
+  the controller's ``max_measurement_age_s`` (or on none);
+- with ``resume = "auto"``: for each fault, the time from the faulted service's liveliness token
+  coming back (its restart ready) to the next non-zero applied twist (``resume_s``; the issue's
+  bound is 2 s);
+- with ``resume = "on_request"``: ``moved_before_resume``, faults after which the arm moved before
+  the drill asked for a resume (it waits ``HOLD_S`` after the restart, then asks).
+
+A SIGSTOPped service is found hung by the supervisor (``--hung-after``), killed and restarted.
+The logger's faults stop nothing (it is off the control path): its ``resume_s`` is 0.
+
+    python benchmarks/drill_faults.py [--long] [--level image|feature] [--resume auto|on_request]
+
+prints one line of JSON: the figures, ``passed`` and the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from up_harness import UpRun, pipeline_graph
+
+LONG_REPEATS, SHORT_REPEATS = 20, 1
+RESUME_BOUND_S = 2.0  # the issue's: motion again within 2 s of ready
+HOLD_S = 3.0  # on_request: how long the drill watches for motion before it asks for a resume
+FAULT_TIMEOUT_S = 120.0  # a fault's restart and motion again, on a loaded machine
+HUNG_AFTER_S = 3.0
+SIGNALS = (signal.SIGKILL, signal.SIGSTOP)
+STALE_SLACK_S = 0.05  # the bridge's and the controller's clocks are one host's; a period's rounding
+
+
+@dataclass
+class Watch:
+    """What the bridge applied and the controller commanded, from Zenoh's threads."""
+
+    bounds: Any
+    max_age_ns: int
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    commands: dict[int, Any] = field(default_factory=dict)  # seq -> TwistCommand (the latest epoch's)
+    last_motion_ns: int = 0  # receive time of the latest non-zero applied twist
+    applied: int = 0
+    out_of_bounds: list[str] = field(default_factory=list)
+    stale_motion: list[str] = field(default_factory=list)
+    errors: int = 0
+
+    def on_sample(self, sample: Any) -> None:
+        from shared.messages import AppliedTwist, TwistCommand, decode
+
+        try:
+            stream = sample.key.rsplit("/", 1)[-1]
+            if stream == "twist":
+                command = decode(TwistCommand, sample.payload)
+                with self.cond:
+                    self.commands[command.header.seq] = command
+                    if len(self.commands) > 4096:  # the newest are the ones applied
+                        for seq in sorted(self.commands)[:1024]:
+                            del self.commands[seq]
+                return
+            applied = decode(AppliedTwist, sample.payload)
+            twist = [float(v) for v in applied.twist]
+            with self.cond:
+                self.applied += 1
+                lo, hi = self.bounds.lower, self.bounds.upper
+                if any(v < lo[i] - 1e-12 or v > hi[i] + 1e-12 for i, v in enumerate(twist)):
+                    self.out_of_bounds.append(f"{twist}")
+                if any(twist):
+                    command = (
+                        self.commands.get(applied.command_seq) if applied.command_seq is not None else None
+                    )
+                    stamp = None if command is None else command.measurement_stamp_ns
+                    # The measurement's age when the controller built the command on it (the bridge
+                    # applies it within its deadman, or not at all).
+                    built = None if command is None else command.header.stamp_ns
+                    if stamp is None or built is None or built - stamp > self.max_age_ns:
+                        age = None if stamp is None or built is None else (built - stamp) / 1e9
+                        self.stale_motion.append(f"seq {applied.command_seq}: measurement age {age}")
+                    self.last_motion_ns = sample.received_ns
+                    self.cond.notify_all()
+        except Exception:  # on a Zenoh thread: counted, never raised
+            with self.cond:
+                self.errors += 1
+
+    def wait_motion_after(self, t_ns: int, timeout_s: float) -> int | None:
+        """The receive time of the first non-zero applied twist after ``t_ns`` (None: none came)."""
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            while self.last_motion_ns <= t_ns:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self.cond.wait(min(remaining, 0.2))
+            return self.last_motion_ns
+
+
+def _wait_token(alive: Any, name: str, present: bool, timeout_s: float) -> int | None:
+    """Wall time [ns] once ``name``'s liveliness token is (or is no longer) up; None on timeout."""
+    deadline = time.monotonic() + timeout_s
+    with alive.condition:  # an RLock: alive.alive takes it again
+        ok = alive.condition.wait_for(
+            lambda: (name in alive.alive) == present, max(0.0, deadline - time.monotonic())
+        )
+    return time.time_ns() if ok else None
+
+
+def run(
+    long: bool,
+    level: str = "image",
+    resume: str = "auto",
+    repeats: int | None = None,
+    services: tuple[str, ...] | None = None,
+    port: int | None = None,
+) -> dict[str, Any]:
+    """The drill (see the module docstring): its figures and ``passed``."""
+    from services.graph import load_graph
+    from services.safety_limits import task_bounds
+    from services.tools.provenance import machine_info
+    from shared.bus import AliveWatcher, open_session, request, subscribe_robot
+
+    n = repeats or (LONG_REPEATS if long else SHORT_REPEATS)
+    faults: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="drill-faults-") as tmp:
+        out = Path(tmp)
+        changes = {"controller": {"safety": {**_safety(level), "resume": resume}}}
+        graph_path = pipeline_graph(level, out, without=("referee",), port=port, changes=changes)
+        graph = load_graph(graph_path)
+        names = [s for s in (services or tuple(graph.nodes)) if s in graph.nodes]
+        watch = Watch(
+            task_bounds(graph), round((graph.controller.safety.max_measurement_age_s + STALE_SLACK_S) * 1e9)
+        )
+        up = UpRun(graph_path, "--hung-after", str(HUNG_AFTER_S))
+        why = None
+        try:
+            if up.wait_for("every service is up", timeout_s=300.0) is None:
+                why = "the pipeline did not come up"
+            with open_session(up.tool_graph.bus, "tool") as session:
+                subscribers = [
+                    subscribe_robot(session, graph.robot, watch.on_sample, pattern=p)
+                    for p in ("bridge/applied_twist", "controller/twist")
+                ]
+                alive = AliveWatcher(session, graph.robot)
+                try:
+                    if why is None and not _first_motion(watch, session, graph.robot, resume, request):
+                        why = "the arm never moved"
+                    for _ in range(n if why is None else 0):
+                        for name in names:
+                            for sig in SIGNALS:
+                                faults.append(
+                                    _fault(up, watch, alive, session, graph.robot, name, sig, resume, request)
+                                )
+                                if faults[-1].get("why"):
+                                    why = f"{name} {sig.name}: {faults[-1]['why']}"
+                                    break
+                            if why:
+                                break
+                        if why:
+                            break
+                finally:
+                    alive.close()
+                    for subscriber in subscribers:
+                        subscriber.close()
+        finally:
+            up.stop()
+    resumes = [f["resume_s"] for f in faults if f.get("resume_s") is not None]
+    moved_early = [f"{f['service']} {f['signal']}" for f in faults if f.get("moved_before_resume")]
+    passed = (
+        why is None
+        and not watch.out_of_bounds
+        and not watch.stale_motion
+        and not moved_early
+        and (
+            resume != "auto" or (len(resumes) == len(faults) and max(resumes, default=0.0) <= RESUME_BOUND_S)
+        )
+    )
+    return {
+        "drill": "faults",
+        "long": long,
+        "level": level,
+        "resume": resume,
+        "faults": len(faults),
+        "services": names,
+        "applied": watch.applied,
+        "out_of_bounds": len(watch.out_of_bounds),
+        "out_of_bounds_first": watch.out_of_bounds[:3],
+        "stale_motion": len(watch.stale_motion),
+        "stale_motion_first": watch.stale_motion[:3],
+        "resume_s_max": max(resumes, default=None),
+        "resume_s_median": sorted(resumes)[len(resumes) // 2] if resumes else None,
+        "resume_bound_s": RESUME_BOUND_S,
+        "moved_before_resume": moved_early,
+        "watch_errors": watch.errors,
+        "why": why,
+        "per_fault": faults,
+        "passed": passed,
+        **machine_info(),
+    }
+
+
+def _first_motion(watch: Watch, session: Any, robot: str, resume: str, request: Any) -> bool:
+    """Whether the arm moves (on_request: once asked to, as an operator would at the start)."""
+    deadline = time.monotonic() + FAULT_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if resume == "on_request":
+            try:
+                request(session, robot, "controller", "resume", 2.0)
+            except Exception:  # not answering yet: asked again
+                pass
+        if watch.wait_motion_after(0, 2.0) is not None:
+            return True
+    return False
+
+
+def _safety(level: str) -> dict[str, Any]:
+    from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, load_graph
+
+    graph = load_graph(DEFAULT_GRAPH if level == "image" else FEATURE_GRAPH)
+    return graph.controller.safety.model_dump(mode="json")
+
+
+def _fault(
+    up: UpRun,
+    watch: Watch,
+    alive: Any,
+    session: Any,
+    robot: str,
+    name: str,
+    sig: signal.Signals,
+    resume: str,
+    request: Any,
+) -> dict[str, Any]:
+    """One fault while the arm moves; what came of it."""
+    import os
+
+    entry: dict[str, Any] = {"service": name, "signal": sig.name}
+    if watch.wait_motion_after(time.time_ns() - 500_000_000, FAULT_TIMEOUT_S) is None:
+        return {**entry, "why": "no motion before the fault"}
+    pid = up.started()[name][-1]
+    t_fault = time.time_ns()
+    os.kill(pid, sig)
+    if _wait_token(alive, name, False, FAULT_TIMEOUT_S) is None:
+        return {**entry, "why": "its token never went"}
+    t_ready = _wait_token(alive, name, True, FAULT_TIMEOUT_S)
+    if t_ready is None:
+        return {**entry, "why": "not restarted"}
+    entry["restart_s"] = round((t_ready - t_fault) / 1e9, 3)
+    if resume == "on_request":
+        time.sleep(HOLD_S)
+        # The stop comes within the deadman or a control period of the fault; motion after that
+        # and before the resume is what must never happen.
+        early = watch.last_motion_ns > t_fault + 500_000_000 and name != "logger"
+        entry["moved_before_resume"] = early
+        t_ask = time.time_ns()
+        try:
+            request(session, robot, "controller", "resume", 5.0)
+        except (TimeoutError, Exception) as error:  # the controller may still be starting
+            entry["resume_error"] = f"{type(error).__name__}: {error}"
+        moved = watch.wait_motion_after(t_ask, FAULT_TIMEOUT_S)
+        entry["moved_after_resume_s"] = None if moved is None else round((moved - t_ask) / 1e9, 3)
+        return entry
+    moved = watch.wait_motion_after(t_ready if name != "logger" else t_fault, FAULT_TIMEOUT_S)
+    if moved is None:
+        return {**entry, "why": "no motion after the restart"}
+    entry["resume_s"] = 0.0 if name == "logger" else round(max(0.0, moved - t_ready) / 1e9, 3)
+    return entry
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--long", action="store_true", help=f"{LONG_REPEATS} faults of each kind per service")
+    parser.add_argument("--level", choices=("image", "feature"), default="image")
+    parser.add_argument("--resume", choices=("auto", "on_request"), default="auto")
+    parser.add_argument("--port", type=int, default=None, help="the router's TCP port (default: a free one)")
+    args = parser.parse_args()
+    print(json.dumps(run(args.long, args.level, args.resume, port=args.port)))
+
+
+if __name__ == "__main__":
+    main()
