@@ -46,6 +46,7 @@ HOLD_S = 3.0  # on_request: how long the drill watches for motion before it asks
 FAULT_TIMEOUT_S = 120.0  # a fault's restart and motion again, on a loaded machine
 HUNG_AFTER_S = 3.0
 SIGNALS = (signal.SIGKILL, signal.SIGSTOP)
+COMMANDS_KEPT = 8192  # the latest commands (a few minutes at 50 Hz), to match the bridge's answers
 STALE_SLACK_S = 0.05  # the bridge's and the controller's clocks are one host's; a period's rounding
 
 
@@ -56,7 +57,10 @@ class Watch:
     bounds: Any
     max_age_ns: int
     cond: threading.Condition = field(default_factory=threading.Condition)
-    commands: dict[int, Any] = field(default_factory=dict)  # seq -> TwistCommand (the latest epoch's)
+    # seq -> TwistCommand, oldest first: a restarted controller counts from 0 again, and its
+    # command replaces the old one of the same number.
+    commands: dict[int, Any] = field(default_factory=dict)
+    unresolved: list[int] = field(default_factory=list)  # motion whose command had not arrived yet
     last_motion_ns: int = 0  # receive time of the latest non-zero applied twist
     applied: int = 0
     out_of_bounds: list[str] = field(default_factory=list)
@@ -71,10 +75,10 @@ class Watch:
             if stream == "twist":
                 command = decode(TwistCommand, sample.payload)
                 with self.cond:
+                    self.commands.pop(command.header.seq, None)
                     self.commands[command.header.seq] = command
-                    if len(self.commands) > 4096:  # the newest are the ones applied
-                        for seq in sorted(self.commands)[:1024]:
-                            del self.commands[seq]
+                    while len(self.commands) > COMMANDS_KEPT:
+                        del self.commands[next(iter(self.commands))]
                 return
             applied = decode(AppliedTwist, sample.payload)
             twist = [float(v) for v in applied.twist]
@@ -84,21 +88,41 @@ class Watch:
                 if any(v < lo[i] - 1e-12 or v > hi[i] + 1e-12 for i, v in enumerate(twist)):
                     self.out_of_bounds.append(f"{twist}")
                 if any(twist):
-                    command = (
-                        self.commands.get(applied.command_seq) if applied.command_seq is not None else None
-                    )
-                    stamp = None if command is None else command.measurement_stamp_ns
-                    # The measurement's age when the controller built the command on it (the bridge
-                    # applies it within its deadman, or not at all).
-                    built = None if command is None else command.header.stamp_ns
-                    if stamp is None or built is None or built - stamp > self.max_age_ns:
-                        age = None if stamp is None or built is None else (built - stamp) / 1e9
-                        self.stale_motion.append(f"seq {applied.command_seq}: measurement age {age}")
+                    if applied.command_seq is None:
+                        self.stale_motion.append("motion answering no command")
+                    elif applied.command_seq in self.commands and (
+                        # not an earlier controller's command of the same number
+                        0
+                        <= applied.header.stamp_ns - self.commands[applied.command_seq].header.stamp_ns
+                        < 10**9
+                    ):
+                        self._check(applied.command_seq)
+                    else:  # the command's sample may come after the bridge's answer to it
+                        self.unresolved.append(applied.command_seq)
                     self.last_motion_ns = sample.received_ns
                     self.cond.notify_all()
         except Exception:  # on a Zenoh thread: counted, never raised
             with self.cond:
                 self.errors += 1
+
+    def _check(self, seq: int) -> None:
+        """The measurement's age when the controller built command ``seq`` on it (the bridge
+        applies it within its deadman, or not at all)."""
+        command = self.commands[seq]
+        stamp, built = command.measurement_stamp_ns, command.header.stamp_ns
+        if stamp is None or built - stamp > self.max_age_ns:
+            age = None if stamp is None else (built - stamp) / 1e9
+            self.stale_motion.append(f"seq {seq}: built on a measurement of age {age} s")
+
+    def finish(self) -> None:
+        """Check the motion whose command came late; one never seen counts as stale."""
+        with self.cond:
+            for seq in self.unresolved:
+                if seq in self.commands:
+                    self._check(seq)
+                else:
+                    self.stale_motion.append(f"seq {seq}: no such command seen")
+            self.unresolved.clear()
 
     def wait_motion_after(self, t_ns: int, timeout_s: float) -> int | None:
         """The receive time of the first non-zero applied twist after ``t_ns`` (None: none came)."""
@@ -175,6 +199,8 @@ def run(
                         if why:
                             break
                 finally:
+                    time.sleep(0.5)  # the last commands' samples
+                    watch.finish()
                     alive.close()
                     for subscriber in subscribers:
                         subscriber.close()
