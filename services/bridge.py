@@ -14,8 +14,19 @@ state is published (there is none), and it reconnects every ``reconnect_s``; onc
 still until the next twist command. A twist the arm refuses (its workspace box, its joint
 limits) stops it and is reported the same way, the connection kept.
 
+The bridge is the safety kernel (shared/command_gate.py): at graph-ready it binds to the
+controller's session (seen through its session token) and applies commands from that session
+only, fresh (stamped within two control periods, not ahead of its clock) and in order (each
+stream's sequence number increasing); every rejection is counted by reason in health. It owns
+the latch: the controller's STOPPED, the loss of the controller's session or a fault of its own
+stops the arm and latches; with ``resume = "on_request"`` (the controller's setting, every
+real-robot graph) only an operator's resume (``vbt resume``, its ``resume`` request) followed by
+the bound controller's RUNNING releases it, so a restarted controller never moves the arm by
+itself; with ``"auto"`` the RUNNING alone does.
+
 Inputs: ``twist`` (TwistCommand, controller/twist), ``safety`` (SafetyStatus, controller/safety,
-optional). Outputs: ``joint_state`` (JointState), ``applied_twist`` (AppliedTwist).
+optional). Outputs: ``joint_state`` (JointState), ``applied_twist`` (AppliedTwist). Request:
+``resume``.
 """
 
 from __future__ import annotations
@@ -23,11 +34,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from shared.command_gate import CommandGate, Latch, LatchReason
 from shared.controllers.base import TwistBounds
 from shared.devices.arm import Arm, ArmConnectionError, ArmError
 from shared.devices.kortex import KortexConfig
@@ -40,7 +52,7 @@ from shared.messages import (
     TwistCommand,
 )
 from shared.pipeline.config import NodeConfig
-from shared.pipeline.node import Emit, Emits, Input, Node, Output, StreamKind
+from shared.pipeline.node import FUTURE_TOLERANCE_NS, NS, Emit, Emits, Input, Node, Output, StreamKind
 from shared.safety import SafetyMode
 
 if TYPE_CHECKING:
@@ -64,6 +76,8 @@ class BridgeConfig(NodeConfig):
     vmax_multiples: tuple[float, float, float, float, float] = DEFAULT_VMAX_MULTIPLES
     arm_rate_hz: float = Field(250.0, ge=250.0)  # the simulated arm's integration rate
     reconnect_s: float = Field(1.0, gt=0.0, le=60.0)  # between tries to reach a lost arm
+    # A command stamped more than this many control periods ago is refused as stale.
+    max_command_age_periods: int = Field(2, ge=1, le=5)
     kortex: KortexConfig = KortexConfig()  # arm = "kortex" only
 
     @field_validator("twist_upper")
@@ -105,10 +119,24 @@ class BridgeNode(Node):
         "joint_state": Output(JointState, StreamKind.STATE),
         "applied_twist": Output(AppliedTwist, StreamKind.STATE),
     }
+    requests = ("resume",)
+    control_path = True
+    watches = ("controller",)
 
-    def __init__(self, config: BridgeConfig, arm: Arm, bounds: TwistBounds | None = None) -> None:
+    def __init__(
+        self,
+        config: BridgeConfig,
+        arm: Arm,
+        control_period_s: float = 0.02,
+        resume: Literal["auto", "on_request"] = "on_request",
+        bounds: TwistBounds | None = None,
+    ) -> None:
         super().__init__(config.rate_hz, config.inputs)
         self.config = config
+        max_age_ns = round(config.max_command_age_periods * control_period_s * NS)
+        self.gate = CommandGate(max_age_ns, FUTURE_TOLERANCE_NS)
+        self.latch = Latch(resume)
+        self.controller_sessions: dict[str, int] = {}
         self.bounds = config.bounds if bounds is None else bounds  # the graph's: safety_limits.task_bounds
         self.arm = arm
         self.running = False  # the graph is ready: commands move the arm
@@ -116,7 +144,6 @@ class BridgeNode(Node):
         self.connected = False
         self.arm_fault: str | None = None  # why the arm is not connected (None: it is)
         self.refusal: str | None = None  # the arm's last refusal, until a motion is accepted
-        self.safety_stopped = False  # the controller's safety says STOPPED
         self.next_connect_t = 0.0
         self.last_command_t: float | None = None
         self.deadman_stops = 0
@@ -140,21 +167,63 @@ class BridgeNode(Node):
         if begin is not None:
             begin(self.seconds(now_ns))
         self.running = True
+        if self.gate.bind(self.controller_sessions) is None:
+            live = self.controller_sessions
+            return self._latch(now_ns, LatchReason.NO_CONTROLLER, f"controller sessions {live}")
         return []
+
+    def on_sessions(self, service: str, sessions: Mapping[str, int], now_ns: int) -> Emits:
+        self.controller_sessions = dict(sessions)
+        if not self.running:
+            return []  # bound at graph-ready
+        binding = self.gate.binding
+        if binding is not None and binding.sender in sessions and len(sessions) == 1:
+            return []
+        if binding is not None:  # its session went, or another one came beside it
+            self.gate.unbind()
+            return self._latch(now_ns, LatchReason.CONTROLLER_LOST, f"sessions now {dict(sessions)}")
+        # Unbound: a (restarted) controller's session, bound if it is the only one and newer;
+        # the latch stays until released as usual.
+        self.gate.bind(sessions)
+        return []
+
+    def on_request(self, name: str, now_ns: int) -> dict[str, Any]:
+        if name != "resume":
+            return super().on_request(name, now_ns)
+        self.latch.request_resume(now_ns)
+        return {
+            "latched": self.latch.latched,
+            "reason": None if self.latch.reason is None else self.latch.reason.value,
+            "bound": self.gate.binding is not None,
+            "blocked_by": self.latch.blocker(),
+        }
+
+    def on_fault(self, reason: str, now_ns: int) -> Emits:
+        return self._latch(now_ns, LatchReason.FAULT, reason)
+
+    def _latch(self, now_ns: int, reason: LatchReason, detail: str) -> Emits:
+        """Latch a stop and stop the arm at once, moving or not."""
+        if self.latch.latch(reason, now_ns):
+            self.report_error(f"latched {reason.value}: {detail}")
+        if reason is LatchReason.SAFETY_STOP:
+            self.safety_stops += 1
+        return [self._stop(now_ns, AppliedReason.STOPPED, None)]
 
     def on_input(self, port: str, message: TwistCommand | SafetyStatus, now_ns: int) -> Emits:  # type: ignore[override]
         if isinstance(message, SafetyStatus):
             return self._on_safety(message, now_ns)
         t = self.seconds(now_ns)
-        self.commands += 1
         if not self.running:
             return [self._applied(now_ns, np.zeros(6), AppliedReason.NOT_STARTED, message)]
+        if self.gate.check("twist", message.header, now_ns) is not None:
+            return []  # counted by reason; nothing reaches the arm, nothing is said to anyone
+        self.commands += 1
         if not self.connected:  # nothing reaches the arm; it was stopped when it was lost
             return [self._applied(now_ns, np.zeros(6), AppliedReason.STOPPED, message)]
         twist = self.bounds.clamp(message.twist)
         # Six numbers: compared in Python, several times cheaper than numpy's calls on them.
         values = twist.tolist()
-        if self.safety_stopped and any(values):
+        if self.latch.latched and any(values):
             return [self._stop(now_ns, AppliedReason.STOPPED, message)]
         try:
             held = self.arm.send_twist(t, twist)
@@ -174,12 +243,19 @@ class BridgeNode(Node):
         return [self._applied(now_ns, twist, reason, message)]
 
     def _on_safety(self, status: SafetyStatus, now_ns: int) -> Emits:
+        if not self.running:
+            return []  # bound at graph-ready: nothing to check against before
         stopped = status.mode is SafetyMode.STOPPED
-        was, self.safety_stopped = self.safety_stopped, stopped
-        if stopped and not was:
+        # A stop of the bound controller is honoured however late it comes; a RUNNING must be fresh.
+        if self.gate.check("safety", status.header, now_ns, fresh=not stopped) is not None:
+            return []
+        if stopped:
+            if self.latch.latched and self.latch.reason is LatchReason.SAFETY_STOP:
+                return []  # still stopped: stopped already
             # Stop at once, moving or not: the controller's zero twists may be late or lost.
-            self.safety_stops += 1
-            return [self._stop(now_ns, AppliedReason.STOPPED, None)]
+            return self._latch(now_ns, LatchReason.SAFETY_STOP, status.reason or "")
+        if status.mode is SafetyMode.RUNNING:
+            self.latch.on_running(status.header.stamp_ns)
         return []
 
     def on_timer(self, now_ns: int) -> Emits:
@@ -229,7 +305,12 @@ class BridgeNode(Node):
             "arm_fault": self.arm_fault,
             "refusal": self.refusal,
             "moving": self.moving,
-            "safety_stopped": self.safety_stopped,
+            "safety_stopped": self.latch.latched,
+            "latched": self.latch.latched,
+            "latch_reason": None if self.latch.reason is None else self.latch.reason.value,
+            "latches": self.latch.count,
+            "bound": None if self.gate.binding is None else self.gate.binding.sender,
+            **{f"rejected.{reason}": count for reason, count in sorted(self.gate.rejections.items())},
             "commands": self.commands,
             "deadman_stops": self.deadman_stops,
             "safety_stops": self.safety_stops,
@@ -370,10 +451,17 @@ ARMS: dict[str, Callable[[GraphConfig], Arm]] = {"sim": sim_arm, "kortex": korte
 
 
 def build(graph: GraphConfig) -> BridgeNode:
-    """The bridge of a graph, with the arm ``bridge.arm`` names, held to the task's bounds."""
+    """The bridge of a graph, with the arm ``bridge.arm`` names, the controller's period and its
+    resume rule, held to the task's bounds."""
     from services.safety_limits import task_bounds
 
-    return BridgeNode(graph.bridge, ARMS[graph.bridge.arm](graph), task_bounds(graph))
+    return BridgeNode(
+        graph.bridge,
+        ARMS[graph.bridge.arm](graph),
+        control_period_s=1.0 / graph.controller.rate_hz,
+        resume=graph.controller.safety.resume,
+        bounds=task_bounds(graph),
+    )
 
 
 def main(graph: GraphConfig) -> None:
