@@ -19,6 +19,7 @@ from shared.messages import AppliedReason, AppliedTwist, Header, TwistCommand
 from vbt_config import CONFIG_DIR
 
 SHIPPED = sorted(CONFIG_DIR.glob("*.toml"))
+CONTROLLER = "c0ffee"  # the controller's session id the bridge binds to
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
@@ -41,9 +42,11 @@ def test_the_simulated_bridge_clamps_to_the_task_not_to_the_authors_box() -> Non
     bridge = build_node("bridge", graph)
     assert isinstance(bridge, BridgeNode)
     bridge.start(0)
+    bridge.on_sessions("controller", {CONTROLLER: 1}, 0)  # bound to this controller's session
     bridge.on_graph_ready(0)
     wild = np.array([1.0, -0.1, 0.01, 0.0, 0.1, 1.0])  # the authors' box: the old simulation bounds
-    (emit,) = bridge.on_input("twist", TwistCommand(header=Header(stamp_ns=1, seq=1), twist=wild), 1)
+    header = Header(stamp_ns=1, seq=1, sender=CONTROLLER, epoch=1)
+    (emit,) = bridge.on_input("twist", TwistCommand(header=header, twist=wild), 1)
     applied = emit.message
     assert isinstance(applied, AppliedTwist) and applied.reason is AppliedReason.CLAMPED
     m = graph.bridge.vmax_multiples
