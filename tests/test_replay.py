@@ -501,7 +501,15 @@ def test_replay_leaves_out_the_command_keys_unless_allowed(
     assert main(["replay", str(feature_recording), "--config", str(config), "--robot", robot, "--max"]) == 0
     wanted = [s for s in sent if s.stream not in COMMAND_STREAMS]
     got = settle(collector, len(wanted))
-    check_replayed(got, wanted, None)
+    # Every other stream, each message once (the replay signs what it stands in for: the bytes
+    # are the signer's test's); not one command.
+    counts: dict[str, int] = defaultdict(int)
+    for g in got:
+        counts[g.stream] += 1
+    expected: dict[str, int] = defaultdict(int)
+    for s in wanted:
+        expected[s.stream] += 1
+    assert counts == expected
     assert "command keys left out" in capsys.readouterr().err
 
 
