@@ -165,7 +165,8 @@ def run(
                 samples.append(sample)
                 time.sleep(max(0.0, period - (time.monotonic() - t0 - t)))
         finally:
-            code = up.stop()
+            # vbt up writes its report from the whole recording before it exits: minutes for a long run.
+            code = up.stop(600.0 if long else 120.0)
         figures = analyse(samples, duration)
         record = recording_check(out / "run")
     worst = max((g for g in figures["rss_growth"].values() if g is not None), default=None)
