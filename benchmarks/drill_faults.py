@@ -241,13 +241,20 @@ def run(
     }
 
 
+def _resume(session: Any, robot: str, request: Any, timeout_s: float) -> dict[str, Any]:
+    """What `vbt resume` does: the bridge's latch, then the controller (services/resume.py)."""
+    from services.resume import request_resume
+
+    return request_resume(lambda service, name: request(session, robot, service, name, timeout_s))
+
+
 def _first_motion(watch: Watch, session: Any, robot: str, resume: str, request: Any) -> bool:
     """Whether the arm moves (on_request: once asked to, as an operator would at the start)."""
     deadline = time.monotonic() + FAULT_TIMEOUT_S
     while time.monotonic() < deadline:
         if resume == "on_request":
             try:
-                request(session, robot, "controller", "resume", 2.0)
+                _resume(session, robot, request, 2.0)
             except Exception:  # not answering yet: asked again
                 pass
         if watch.wait_motion_after(0, 2.0) is not None:
@@ -296,8 +303,8 @@ def _fault(
         entry["moved_before_resume"] = early
         t_ask = time.time_ns()
         try:
-            request(session, robot, "controller", "resume", 5.0)
-        except (TimeoutError, Exception) as error:  # the controller may still be starting
+            _resume(session, robot, request, 5.0)
+        except Exception as error:  # the controller may still be starting
             entry["resume_error"] = f"{type(error).__name__}: {error}"
         moved = watch.wait_motion_after(t_ask, FAULT_TIMEOUT_S)
         entry["moved_after_resume_s"] = None if moved is None else round((moved - t_ask) / 1e9, 3)
