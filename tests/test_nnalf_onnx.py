@@ -131,3 +131,23 @@ def test_backend_choices_and_errors(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="threads"):
         nnalf_onnx.OnnxSegmenter(DEFAULT_WEIGHTS, threads=0)
     assert math.isfinite(nnalf_onnx.EXPORT_VERSION)
+
+
+def test_the_segmenter_service_takes_the_backend(cache: Path) -> None:
+    from pydantic import ValidationError
+
+    from services.segmenter import SegmenterConfig, build_segmenter
+
+    node = build_segmenter(
+        SegmenterConfig(method="nnalf", device="cpu", backend="onnxruntime", threads=1), TactileModel()
+    )
+    assert node.extractor.segmenter.backend == "onnxruntime"  # type: ignore[attr-defined]
+    assert node.health_details()["device"] == "cpu (onnxruntime, fp32)"
+    torch_config = SegmenterConfig(method="nnalf", device="cpu", backend="torch")
+    torch_node = build_segmenter(torch_config, TactileModel())
+    assert torch_node.health_details()["device"] == "cpu"
+    for bad in ({"backend": "onnxruntime"}, {"precision": "int8"}):
+        with pytest.raises(ValidationError, match="NNaLF"):
+            SegmenterConfig(method="ealf", **bad)
+    with pytest.raises(ValidationError):
+        SegmenterConfig(method="nnalf", backend="tensorrt")  # type: ignore[arg-type]
