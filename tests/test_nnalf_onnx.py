@@ -83,10 +83,23 @@ def test_onnxruntime_gives_torchs_probabilities_and_lines(
     assert contacts >= 8  # the real frames and most rendered ones have a contour
 
 
-def test_int8_model_finds_the_same_lines(cache: Path, frames: list[np.ndarray]) -> None:
+def test_int8_model_finds_the_same_lines(cache: Path, frames: list[np.ndarray], tmp_path: Path) -> None:
     int8 = make_nnalf_extractor(backend="onnxruntime", precision="int8", threads=1)
-    assert int8.segmenter.path.name.endswith("-int8.onnx")
+    # The shipped checkpoint's int8 model ships beside it (python -m shared.perception.nnalf_onnx).
+    assert int8.segmenter.path == DEFAULT_WEIGHTS.with_name("nnalf-int8.onnx")
     fp32 = make_nnalf_extractor(backend="onnxruntime", threads=1)
+    # And the quantization itself, from the export (12 calibration frames here).
+    ckpt = tmp_path / "copy.pt"
+    ckpt.write_bytes(DEFAULT_WEIGHTS.read_bytes())
+    made = nnalf_onnx.onnx_model_path(ckpt, "int8")
+    assert made.parent == cache / "onnx" and made.name.endswith("-int8.onnx")
+    fresh = make_nnalf_extractor(weights=ckpt, backend="onnxruntime", precision="int8", threads=1)
+    assert fresh.segmenter.path == made
+    for rgb in frames[:3]:
+        a, b = fp32.extract_rgb(rgb), fresh.extract_rgb(rgb)
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            assert orientation_error_rad(a, b) < 0.03
     for rgb in frames:
         a, b = fp32.extract_rgb(rgb), int8.extract_rgb(rgb)
         assert (a is None) == (b is None)

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 SOURCES = ("pyproject.toml", "README.md", "shared", "services", "config")  # what a wheel is built from
 # Files a program reads at run time, by suffix (tests/test_packaging.py checks they are all shipped).
-DATA_SUFFIXES = {".toml", ".csv", ".json", ".json5", ".npz", ".pt", ".png", ".md"}
+DATA_SUFFIXES = {".toml", ".csv", ".json", ".json5", ".npz", ".pt", ".onnx", ".png", ".md"}
 
 
 def test_package_list_is_complete() -> None:
@@ -74,6 +74,7 @@ def test_wheel_carries_config_weights_and_data(wheel: zipfile.ZipFile) -> None:
         "vbt_config/scenarios/s-shape.toml",
         "vbt_config/controllers/vbt-mpc.toml",
         "shared/perception/weights/nnalf.pt",
+        "shared/perception/weights/nnalf-int8.onnx",
     ):
         assert required in names, f"the wheel lacks {required}"
     assert any(re.fullmatch(r"vbt_config/contours/[^/]+\.csv", n) for n in names), (

@@ -262,3 +262,26 @@ class OnnxSegmenter:
         np.copyto(self._input[0], small.transpose(2, 0, 1), casting="unsafe")
         logits = self._session.run([OUTPUT_NAME], {INPUT_NAME: self._input})[0][0, 0]
         return (0.5 + 0.5 * np.tanh(0.5 * logits)).astype(np.float32)  # the logistic, without overflow
+
+
+def write_beside(weights: str | Path, precision: OnnxPrecision) -> Path:
+    """Export (and quantize) checkpoint ``weights`` to ``<checkpoint>[-int8].onnx`` beside it, the
+    file :func:`onnx_model_path` takes first: how the shipped int8 model is made."""
+    ckpt = Path(weights)
+    source = onnx_model_path(ckpt, precision)
+    target = ckpt.with_name(f"{ckpt.stem}{'' if precision == 'fp32' else '-int8'}.onnx")
+    if source != target:
+        _atomic_write(source.read_bytes(), target)
+    return target
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="write an NNaLF checkpoint's ONNX model beside it")
+    parser.add_argument("--weights", default=None, help="the checkpoint (default: the shipped one)")
+    parser.add_argument("--precision", choices=("fp32", "int8"), default="int8")
+    args = parser.parse_args()
+    from shared.perception.nnalf import DEFAULT_WEIGHTS
+
+    print(write_beside(args.weights or DEFAULT_WEIGHTS, args.precision))
