@@ -577,8 +577,12 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur of a float32 image; large sigmas at half resolution (same result, faster)."""
     if sigma < 6.0:
         return cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
-    h, w = img.shape[:2]
-    small = cv2.pyrDown(img)
+    return _blur_half(cv2.pyrDown(img), sigma, img.shape)
+
+
+def _blur_half(small: np.ndarray, sigma: float, shape: tuple[int, ...]) -> np.ndarray:
+    """:func:`_blur`'s large-sigma path from the image's ``cv2.pyrDown`` (full size ``shape``)."""
+    h, w = shape[:2]
     # pyrDown / pyrUp each add about 1 px (full resolution) of Gaussian blur.
     small = cv2.GaussianBlur(
         small, (0, 0), math.sqrt(max(sigma**2 - 2.0, 1.0)) / 2.0, borderType=cv2.BORDER_REFLECT
@@ -746,9 +750,20 @@ class TactileRenderer:
         return self._noise_bank[start : start + n].reshape(shape)
 
     def _kernel(self, load: np.ndarray) -> np.ndarray:
-        out = np.zeros_like(load)
+        # The half-resolution image is shared by the large scales (_blur would make it for each).
+        small = None
+        out: np.ndarray | None = None
         for w, sigma in zip(self._weights, self.params.gel_sigmas_px, strict=True):
-            out += w * _blur(load, sigma)
+            if sigma < 6.0:
+                part = _blur(load, sigma)
+            else:
+                small = cv2.pyrDown(load) if small is None else small
+                part = _blur_half(small, sigma, load.shape)
+            if out is None:
+                out = np.float32(w) * part
+            else:
+                out += np.float32(w) * part
+        assert out is not None  # RenderParams has at least one scale
         return out
 
     def shading(self, h: np.ndarray) -> np.ndarray:
