@@ -2,7 +2,10 @@
 
 Every experiment runs trials with `vbt run`'s machinery (tuned gains from config/controllers/,
 evaluation seed 0, apart from the tuning seed) and writes its figures to DIR/EXPERIMENT.json, the
-per-run summaries and plots under DIR/runs/, and all tables to DIR/results.md.
+per-run summaries and plots under DIR/runs/, and all tables to DIR/results.md. With ``--write``
+the tables also go into a docs page (docs/results.md), in a block of their own per measurement
+model under the provenance header (date, commit, CPU, cores, package versions), so that every
+figure there says what made it.
 """
 
 from __future__ import annotations
@@ -12,12 +15,12 @@ import json
 import os
 import sys
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from services.tools.cluster import ClusterError, add_cluster_argument, trial_executor
 from shared.sim.tuning import PAPER_RMSE
 
 EVALUATION_SEED = 0
@@ -59,10 +62,16 @@ def _run(spec: RunSpec, out: Path, measurement_model: str | None = None) -> dict
 
 
 def run_all(
-    specs: list[RunSpec], out: Path, workers: int | None = None, measurement_model: str | None = None
+    specs: list[RunSpec],
+    out: Path,
+    workers: int | None = None,
+    measurement_model: str | None = None,
+    cluster: str | None = None,
 ) -> list[dict]:
+    """Every spec's run, in order: in ``workers`` local processes, or on the Dask cluster at
+    ``cluster`` (services/tools/cluster.py; the figures land under ``out`` on the workers' disk)."""
     workers = workers or min(len(specs), os.cpu_count() or 1)
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with trial_executor(workers, cluster) as pool:
         return list(pool.map(_run, specs, [out] * len(specs), [measurement_model] * len(specs)))
 
 
@@ -218,6 +227,7 @@ def run_experiments(
     workers: int | None = None,
     tables_only: bool = False,
     measurement_model: str | None = None,
+    cluster: str | None = None,
 ) -> Path:
     """Run the named experiments (or, with tables_only, re-read their saved runs) and write the
     tables; results.md then gathers every experiment's table found in out."""
@@ -230,7 +240,7 @@ def run_experiments(
                 raise FileNotFoundError(f"{saved}: no saved runs of {name}; run it first")
             summaries = json.loads(saved.read_text())["runs"]
         else:
-            summaries = run_all(list(experiment.runs), out, workers, measurement_model)
+            summaries = run_all(list(experiment.runs), out, workers, measurement_model, cluster)
         data, table = experiment.table(summaries)
         saved.write_text(json.dumps(data, indent=2))
         (out / f"{name}.md").write_text(table + "\n")
@@ -245,6 +255,40 @@ def run_experiments(
     return results
 
 
+# The docs page's block per measurement model, and its heading (None: the scenarios' own, measured).
+PAGE_SECTIONS = {
+    "measured": "## Measured model (the default)",
+    "white": "## White noise (the paper's Table I: 10.4 px, 0.034 rad)",
+}
+DEFAULT_PAGE = "docs/results.md"
+
+
+def experiments_command(args: argparse.Namespace) -> str:
+    """The command line that reproduces this run's tables (what the page's header names)."""
+    parts = ["vbt experiments"]
+    if args.only:
+        parts.append("--only " + " ".join(args.only))
+    if args.measurement_model:
+        parts.append(f"--measurement-model {args.measurement_model}")
+    if args.tables_only:
+        parts.append("--tables-only")
+    parts.append("--write" if args.write == DEFAULT_PAGE else f"--write {args.write}")
+    return " ".join(parts)
+
+
+def write_page(results: Path, page: Path, measurement_model: str | None, command: str) -> Path:
+    """Put results.md's tables into ``page`` as the block of their measurement model, under the
+    provenance header for ``command``; the rest of the page (the other model's block, the text
+    around) is kept as it is."""
+    from services.tools.provenance import write_section
+
+    model = measurement_model or "measured"
+    tables = results.read_text().strip()
+    if not tables:
+        raise ValueError(f"{results}: no tables to write")
+    return write_section(page, f"experiments-{model}", f"{PAGE_SECTIONS[model]}\n\n{tables}\n", command)
+
+
 def cmd_experiments(args: argparse.Namespace) -> int:
     names = args.only or list(EXPERIMENTS)
     unknown = sorted(set(names) - set(EXPERIMENTS))
@@ -253,12 +297,15 @@ def cmd_experiments(args: argparse.Namespace) -> int:
         return 2
     try:
         results = run_experiments(
-            names, Path(args.out), args.workers, args.tables_only, args.measurement_model
+            names, Path(args.out), args.workers, args.tables_only, args.measurement_model, args.cluster
         )
-    except FileNotFoundError as error:
+    except (FileNotFoundError, ClusterError) as error:
         print(f"vbt experiments: {error}", file=sys.stderr)
         return 2
     print(f"tables in {results}")
+    if args.write:
+        page = write_page(results, Path(args.write), args.measurement_model, experiments_command(args))
+        print(f"written into {page}")
     return 0
 
 
@@ -269,6 +316,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     experiments.add_argument("--only", nargs="+", default=None, help="experiments to run (default: all)")
     experiments.add_argument("--out", default="runs/experiments")
     experiments.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    add_cluster_argument(experiments)
     experiments.add_argument(
         "--tables-only", action="store_true", help="rewrite the tables from the runs saved in --out"
     )
@@ -278,5 +326,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="the simulated features' errors: NNaLF's measured ones (the default of the scenarios) "
         "or the paper's white noise",
+    )
+    experiments.add_argument(
+        "--write",
+        nargs="?",
+        const=DEFAULT_PAGE,
+        default=None,
+        metavar="PAGE",
+        help=f"also write the tables into PAGE (default {DEFAULT_PAGE}) under a provenance header",
     )
     experiments.set_defaults(func=cmd_experiments)
