@@ -46,8 +46,11 @@ def documents() -> list[Path]:
 
 
 def prose(text: str) -> str:
-    """The text without code blocks (a command's output may name anything)."""
-    return re.sub(r"```.*?```", "", text, flags=re.S)
+    """The text without code blocks (a command's output may name anything) and without the
+    provenance headers above measured figures (services/tools/provenance.py: they name the CPU and
+    the date by design)."""
+    text = re.sub(r"```.*?```", "", text, flags=re.S)
+    return re.sub(r"^\*Written by `[^`\n]+` on [^\n]*$", "", text, flags=re.M)
 
 
 def tables(text: str) -> list[tuple[int, list[list[str]]]]:
