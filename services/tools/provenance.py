@@ -30,7 +30,8 @@ KEY_PACKAGES = (
     "pydantic",
 )
 
-_REPO = Path(__file__).resolve().parents[2]
+# git finds the checkout from this module's folder upwards (an installed copy has none: "unknown").
+_HERE = Path(__file__).resolve().parent
 
 
 def git_commit() -> str:
@@ -42,13 +43,13 @@ def git_commit() -> str:
         return given
     try:
         head = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=_REPO, capture_output=True, text=True, timeout=5, check=False
+            ["git", "rev-parse", "HEAD"], cwd=_HERE, capture_output=True, text=True, timeout=5, check=False
         )
         if head.returncode != 0 or not head.stdout.strip():
             return "unknown"
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=_REPO,
+            cwd=_HERE,
             capture_output=True,
             text=True,
             timeout=5,
