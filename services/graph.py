@@ -73,6 +73,9 @@ class SimulationConfig(Strict):
 class GraphConfig(Strict):
     robot: str = "sim"
     nodes: list[str]
+    # Each service (and `vbt router`) ends by itself once the referee reports (docker compose's
+    # graph; `vbt up` ends its services itself): services/run_end.py.
+    end_with_referee: bool = False
     bus: BusConfig = BusConfig()
     simulation: SimulationConfig | None = None
     bridge: BridgeConfig = BridgeConfig()

@@ -1,6 +1,7 @@
 """logger: records every stream of the robot to MCAP, one channel per key.
 
-Each message is written as it travelled (msgpack bytes), on the channel of its key
+Each message is written as it travelled (msgpack bytes; a tactile frame packed without loss, by
+default: services/frame_recording.py), on the channel of its key
 (``vbt/<robot>/<service>/<stream>``), with the JSON Schema of its message model; ``log_time`` is
 when the logger received it, ``publish_time`` its capture stamp, ``sequence`` its header's (modulo
 2**32, MCAP's width). The file's metadata hold the graph, the scenario, the package version and the
@@ -17,7 +18,8 @@ section, counted uncompressed; a larger message gets a file of its own) or span 
 time; each file is complete in itself: the metadata again, every channel and schema again.
 
 Views (``views``, on by default): beside the raw channels, the Foxglove app's view of the same
-messages, which it opens with no extension (``shared/foxglove_views.py``): ``/<service>/<stream>``
+messages, which it opens with no extension (``shared/foxglove_views.py``; the frames' views at most
+``frame_views_hz``, 1 Hz by default: services/frame_recording.py): ``/<service>/<stream>``
 as JSON with a JSON Schema (measurements, estimates, twists, applied twists, safety states, joint
 states, health, the referee's status and report), the tactile frames as ``foxglove.RawImage``
 (``/sensor/frame/rgb``, ``/sensor/frame/depth``), the sensor pose as ``foxglove.FrameTransforms``
@@ -47,6 +49,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import os
 import subprocess
 import sys
 from collections.abc import Mapping
@@ -59,6 +62,7 @@ import lz4.frame
 import numpy as np
 from pydantic import Field
 
+from services.frame_recording import FramePolicy, FrameStorage
 from shared.foxglove_views import ViewChannel, ViewMessage, Views
 from shared.mcap_writer import LeanMcapWriter
 from shared.messages import LogLine, Message, MessageError, ServiceState
@@ -101,6 +105,11 @@ class LoggerConfig(NodeConfig):
     views: bool = True  # Foxglove's view channels beside the raw ones (false: raw only)
     foxglove_port: int | None = Field(None, ge=0, le=65535)  # serve the views live (0: a free port)
     foxglove_host: str = "127.0.0.1"  # "0.0.0.0" for a Foxglove app on another machine
+    # Tactile frames (services/frame_recording.py): packed without loss, or as they travelled; at
+    # most frames_hz of them (None: all); their Foxglove views at most frame_views_hz (0: none).
+    frames: FrameStorage = "png"
+    frames_hz: float | None = Field(None, gt=0.0)
+    frame_views_hz: float | None = Field(1.0, ge=0.0)
 
 
 @dataclass
@@ -171,6 +180,7 @@ class LoggerNode(Node):
         self._view_channels: dict[str, int] = {}  # topic -> id, in the current file
         self._streams: dict[str, _Stream] = {}  # every stream seen, in order (for the next file)
         self._views = Views(contour)
+        self._frames = FramePolicy(config.frames, config.frames_hz, config.frame_views_hz)
         self._live: _LiveView | None = None
         self._live_scene_ns: int | None = None  # when the live view last sent the contour
         self._next_n = 0  # the file number to try next
@@ -272,7 +282,9 @@ class LoggerNode(Node):
             if known is None:
                 known = self._streams[stream] = _Stream(f"vbt/{self.robot}/{stream}", self._model(stream))
             channel = self._channels[stream] = self._writer.register_channel(
-                topic=known.topic, message_encoding=MESSAGE_ENCODING, schema_id=self._schema(known.model)
+                topic=known.topic,
+                message_encoding=self._frames.encoding(known.model, MESSAGE_ENCODING),
+                schema_id=self._schema(known.model),
             )
             self._chunk_bytes += CHANNEL_RECORD_BYTES + len(known.topic)  # they go in the open chunk
         return channel
@@ -388,7 +400,12 @@ class LoggerNode(Node):
                 self.unwritten += 1
                 return
             self._reopen(log_time_ns)
-        if not self.config.views:
+        model = self._model(stream)
+        stored = self._frames.store(model, payload, log_time_ns)
+        if stored is None:
+            return  # a frame beyond frames_hz (counted)
+        payload = stored
+        if not self.config.views or not self._frames.views_due(model, log_time_ns):
             views = []
         record_bytes = (
             MESSAGE_RECORD_BYTES + len(payload) + sum(MESSAGE_RECORD_BYTES + len(v.data) for v in views)
@@ -463,14 +480,24 @@ class LoggerNode(Node):
             "views": self.config.views,
             "view_messages": self.view_messages,
             "view_failures": self.view_failures,
+            "frames_skipped": self._frames.skipped,
+            "frames_stored_share": (
+                round(self._frames.stored_bytes / self._frames.raw_bytes, 4) if self._frames.raw_bytes else None
+            ),
             "live_port": self.live_port,
             "live_sent": 0 if self._live is None else self._live.sent,
             "live_failures": self.live_failures,
         }
 
 
+GIT_COMMIT_ENV = "VBT_GIT_COMMIT"  # set where there is no checkout (the image: a build argument)
+
+
 def git_commit() -> str:
-    """The commit of the checkout this runs from, or "unknown" (an installed copy has none)."""
+    """$VBT_GIT_COMMIT if set, else the commit of the checkout this runs from, else "unknown"."""
+    explicit = os.environ.get(GIT_COMMIT_ENV, "").strip()
+    if explicit and explicit != "unknown":
+        return explicit
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"],

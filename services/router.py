@@ -14,6 +14,7 @@ import argparse
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -22,6 +23,7 @@ from pydantic import ValidationError
 
 from shared.bus import SIGNAL_POLL_S, BusError, describe_session, exit_watchdog, log, open_session
 from shared.pipeline.config import BusConfig
+from shared.pipeline.heartbeat import Heartbeat
 
 
 def load_bus(path: Path) -> BusConfig:
@@ -39,8 +41,10 @@ def with_listen(bus: BusConfig, listen: list[str] | None) -> BusConfig:
     return BusConfig.model_validate({**bus.model_dump(), "router_listen": listen})
 
 
-def main(bus: BusConfig, listen: list[str] | None = None) -> None:
-    """Route until SIGINT or SIGTERM (from the main thread). BusError if it cannot listen."""
+def main(bus: BusConfig, listen: list[str] | None = None, end_robot: str | None = None) -> None:
+    """Route until SIGINT or SIGTERM (from the main thread), or with ``end_robot`` until that
+    robot's referee has reported and its services have left (services/run_end.py). BusError if it
+    cannot listen."""
     bus = with_listen(bus, listen)
     stop = threading.Event()
 
@@ -51,12 +55,21 @@ def main(bus: BusConfig, listen: list[str] | None = None) -> None:
 
     previous: dict[int, Any] = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with open_session(bus, "router"):
+        with open_session(bus, "router") as session:
             log(f"{describe_session(bus, 'router')}")
+            close = None
+            if end_robot is not None:
+                from services.run_end import router_end  # the graph's modules: not for `vbt --help`
+
+                close = router_end(session, end_robot, stop)
             # In slices: a signal the kernel hands to one of Zenoh's threads sets Python's flag
             # but wakes no untimed wait, and the handler runs only when this thread wakes.
+            heartbeat = Heartbeat.from_env("router")  # for a container's healthcheck
             while not stop.wait(SIGNAL_POLL_S):
-                pass
+                heartbeat.beat("ready", time.monotonic())
+            heartbeat.write("stopped", time.monotonic())
+            if close is not None:
+                close()
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -68,8 +81,15 @@ def cmd_router(args: argparse.Namespace) -> int:
         from services.service import exit_with_parent
 
         exit_with_parent(args.parent_pid)
+    end_robot = None
     try:
-        bus = load_bus(Path(args.config)) if args.config else BusConfig()
+        if args.config:
+            from services.graph import load_graph  # as load_bus: not for `vbt --help`
+
+            graph = load_graph(Path(args.config))
+            bus, end_robot = graph.bus, (graph.robot if graph.end_with_referee else None)
+        else:
+            bus = BusConfig()
         bus = with_listen(bus, args.listen)
     except ValidationError as error:
         print(f"vbt router: --listen: {error.errors()[0]['msg']}", file=sys.stderr)
@@ -78,7 +98,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         print(f"vbt router: {error}", file=sys.stderr)
         return 2
     try:
-        main(bus)
+        main(bus, end_robot=end_robot)
     except BusError as error:
         print(f"vbt router: {error}", file=sys.stderr)
         return 1

@@ -3,7 +3,8 @@
 This is what `vbt up` starts for each service and what each docker compose container runs. It
 loads the graph (``config/sim.toml`` by default, or the JSON `vbt up` writes), checks that NAME
 is one of its services, and runs that service's ``main``: the node on the Zenoh executor until
-SIGINT or SIGTERM. A bad graph or a service that cannot be built is a clear error (exit 2); a bus
+SIGINT or SIGTERM (or, with the graph's ``end_with_referee``, until the referee's report:
+services/run_end.py; the referee then exits with the verdict). A bad graph or a service that cannot be built is a clear error (exit 2); a bus
 that cannot be joined exits 1.
 """
 
@@ -15,8 +16,10 @@ import importlib
 import os
 import signal
 import sys
+from contextlib import ExitStack
 
 from services.graph import SERVICES, load_graph
+from services.run_end import watch_for_end
 from shared.bus import BusError
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
@@ -44,7 +47,12 @@ def cmd_service(args: argparse.Namespace) -> int:
         nice = getattr(graph, args.name).nice
         if nice:
             os.nice(nice)  # this process yields the CPU to the control path's
-        module.main(graph)
+        with ExitStack() as stack:
+            watch = watch_for_end(stack, graph.bus, graph.robot, args.name) if graph.end_with_referee else None
+            module.main(graph)
+        verdict = None if watch is None else watch.exit_code()
+        if args.name == "referee" and verdict is not None:
+            return verdict  # the run's verdict as this container's exit status (services/run_end.py)
     except ValueError as error:
         print(f"vbt service {args.name}: {error}", file=sys.stderr)
         return 2

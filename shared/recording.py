@@ -14,7 +14,8 @@ record from the start instead and keeps every complete chunk:
 :func:`info` describes a file (channels, schemas, counts, time range, metadata, the gaps in each
 channel's sequence numbers, how it ended); :func:`recover` writes what a cut-short file still
 holds to a new, complete MCAP (chunked, LZ4, with a summary and footer) that any reader opens.
-Bad input (a missing file, a file that is not MCAP) raises :class:`RecordingError`.
+Bad input (a missing file, a file that is not MCAP) raises :class:`RecordingError`. Tactile
+frames the logger packed (``shared/frame_codec.py``) come out of ``messages`` as they travelled.
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ from mcap.records import (
 )
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
+
+from shared.frame_codec import FRAME_ENCODING, FrameCodecError
+from shared.frame_codec import unpack as unpack_frame
 
 MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
 RECORD_HEAD = 9  # opcode (1 byte) and length (8)
@@ -158,12 +162,25 @@ class RecordingReader:
         self.chunks = 0
         self.orphans = 0
         self.ending: Ending | None = None
+        self.undecodable = 0  # packed frames that did not unpack (messages())
 
-    def messages(self) -> Iterator[RecordedMessage]:
+    def messages(self, unpack_frames: bool = True) -> Iterator[RecordedMessage]:
+        """Every message in file order. A packed tactile frame (``FRAME_ENCODING``) comes back as
+        the bytes that travelled, unless ``unpack_frames`` is false (a reader with no use for its
+        pixels saves the decoding); one that does not unpack is skipped and counted in
+        ``undecodable``."""
+        self.undecodable = 0
         for record in self.records():
             if isinstance(record, Message):
                 channel = self.channels[record.channel_id]
                 schema = self.schemas.get(channel.schema_id)
+                data = record.data
+                if unpack_frames and channel.message_encoding == FRAME_ENCODING:
+                    try:
+                        data = unpack_frame(data)
+                    except FrameCodecError:
+                        self.undecodable += 1
+                        continue
                 yield RecordedMessage(
                     channel_id=record.channel_id,
                     topic=channel.topic,
@@ -171,7 +188,7 @@ class RecordingReader:
                     log_time=record.log_time,
                     publish_time=record.publish_time,
                     sequence=record.sequence,
-                    data=record.data,
+                    data=data,
                 )
 
     def records(self) -> Iterator[McapRecord]:

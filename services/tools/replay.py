@@ -135,6 +135,8 @@ def read_recording(
     from mcap.reader import make_reader
 
     from shared.bus import parse_data_key
+    from shared.frame_codec import FRAME_ENCODING, FrameCodecError
+    from shared.frame_codec import unpack as unpack_frame
 
     p = Path(path).expanduser()
     if not p.exists():
@@ -169,7 +171,7 @@ def read_recording(
     skipped = []
     for channel_id, channel in summary.channels.items():
         schema = summary.schemas.get(channel.schema_id)
-        if channel.message_encoding != MESSAGE_ENCODING or parse_data_key(channel.topic) is None:
+        if channel.message_encoding not in (MESSAGE_ENCODING, FRAME_ENCODING) or parse_data_key(channel.topic) is None:
             skipped.append(channel.topic)
             continue
         topics[channel.topic] = schema.name if schema is not None else ""
@@ -187,13 +189,19 @@ def read_recording(
                 for schema, channel, message in make_reader(f).iter_messages(
                     topics=wanted, log_time_order=True
                 ):
+                    data = bytes(message.data)
+                    if channel.message_encoding == FRAME_ENCODING:
+                        try:
+                            data = unpack_frame(data)  # the bytes that travelled, exactly
+                        except FrameCodecError as error:
+                            raise ReplayError(f"{p}: a packed frame at {message.log_time} ns: {error}") from None
                     yield Recorded(
                         channel.topic,
                         "" if schema is None else schema.name,
                         message.log_time,
                         message.publish_time,
                         message.sequence,
-                        bytes(message.data),
+                        data,
                     )
         except (McapError, OSError, EOFError, ValueError) as error:
             raise ReplayError(f"{p}: cannot read its messages ({type(error).__name__}: {error})") from None

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.frame_codec import FRAME_ENCODING
 from shared.messages import (
     AppliedTwist,
     ContourMeasurement,
@@ -110,7 +111,7 @@ class RecordingFile:
 
 def _is_raw(topic: str, encoding: str) -> bool:
     """A channel as the pipeline sent it: ``vbt/<robot>/<service>/<stream>``, msgpack."""
-    return encoding == MESSAGE_ENCODING and topic.startswith("vbt/") and topic.count("/") == 3
+    return encoding in (MESSAGE_ENCODING, FRAME_ENCODING) and topic.startswith("vbt/") and topic.count("/") == 3
 
 
 def _stream_of(topic: str) -> str:
@@ -124,7 +125,7 @@ def read_file(path: Path) -> RecordingFile:
     summary = info(path)
     reader = RecordingReader(path)
     streams: dict[str, list[RecordedMessage]] = {}
-    for message in reader.messages():
+    for message in reader.messages(unpack_frames=False):  # frames are counted, not looked at
         # The pipeline's own channels only: views beside them (Foxglove's JSON) are derived data.
         if not _is_raw(message.topic, reader.channels[message.channel_id].message_encoding):
             continue

@@ -89,6 +89,7 @@ from shared.bus import (
 )
 from shared.messages import Header, Health, LogLevel, Message, MessageError, ServiceState, encode
 from shared.pipeline.config import BusConfig, check_robot_name
+from shared.pipeline.heartbeat import Heartbeat
 from shared.pipeline.node import NS, Emit, Node
 
 RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldest go
@@ -194,6 +195,7 @@ class _Executor:
         self._last_fault_mono: float | None = None
         self._health_seq = 0
         self._health_key = health_key(robot, self.service)
+        self._heartbeat = Heartbeat.from_env(self.service)  # for a container's healthcheck
 
     # --- lifecycle ------------------------------------------------------------------------------
 
@@ -210,6 +212,7 @@ class _Executor:
                     threading.Thread(
                         target=self._watch_stop, name=f"{self.service}-stop", daemon=True
                     ).start()
+                self._heartbeat.write(ServiceState.STARTING.value, time.monotonic())
                 log(f"joining the bus as a {describe_session(self.bus, 'service')}")
                 with open_session(self.bus, "service", wake=self.cond, cancelled=self._stop_requested) as s:
                     try:
@@ -228,6 +231,7 @@ class _Executor:
         except (_SignalStop, OpenCancelledError):
             pass  # a stop on request (the process exits 0), or before the bus was even joined
         finally:
+            self._heartbeat.write("stopped", time.monotonic())
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
         log("stopped")
@@ -375,6 +379,8 @@ class _Executor:
                         tick += skipped
                     next_tick = anchor + round(tick * period_ns)
                     self._call("on_timer", self.node.on_timer, time.time_ns())
+                if self._heartbeat.due(time.monotonic()):
+                    self._heartbeat.write(self._state().value, time.monotonic())
         finally:
             with self.cond:
                 self._closing = True
@@ -648,6 +654,18 @@ class _Executor:
             fields["details"] = self._executor_details()
             fields["errors"] = [*errors, f"health_details is not a map of numbers and strings: {error}"[:300]]
             return Health(**fields)
+
+    def _state(self) -> ServiceState:
+        """The node's state, but READY reads DEGRADED while a fault is recent (loop thread only)."""
+        try:
+            state = ServiceState(self.node.health_state())
+        except Exception as error:
+            state = ServiceState.DEGRADED
+            self._fault("handler_errors", f"health_state raised {type(error).__name__}: {error}", error)
+        recent = self._last_fault_mono is not None and (
+            time.monotonic() - self._last_fault_mono < DEGRADED_WINDOW_S
+        )
+        return ServiceState.DEGRADED if state is ServiceState.READY and recent else state
 
     def _executor_details(self) -> dict[str, float | int | str | bool | None]:
         details: dict[str, float | int | str | bool | None] = {
