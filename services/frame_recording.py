@@ -30,7 +30,9 @@ class FramePolicy:
     def __init__(self, frames: FrameStorage, frames_hz: float | None, frame_views_hz: float | None) -> None:
         self.frames = frames
         self._period_ns = None if frames_hz is None else round(NS / frames_hz)
-        self._view_period_ns = None if frame_views_hz is None or frame_views_hz == 0 else round(NS / frame_views_hz)
+        self._view_period_ns = (
+            None if frame_views_hz is None or frame_views_hz == 0 else round(NS / frame_views_hz)
+        )
         self._views = frame_views_hz != 0
         self._last_ns: int | None = None
         self._last_view_ns: int | None = None
@@ -50,7 +52,11 @@ class FramePolicy:
         """What to write for this message (None: not recorded, counted in ``skipped``)."""
         if not self.is_frame(model):
             return payload
-        if self._period_ns is not None and self._last_ns is not None and log_time_ns - self._last_ns < self._period_ns:
+        if (
+            self._period_ns is not None
+            and self._last_ns is not None
+            and log_time_ns - self._last_ns < self._period_ns
+        ):
             self.skipped += 1
             return None
         self._last_ns = log_time_ns

@@ -482,7 +482,9 @@ class LoggerNode(Node):
             "view_failures": self.view_failures,
             "frames_skipped": self._frames.skipped,
             "frames_stored_share": (
-                round(self._frames.stored_bytes / self._frames.raw_bytes, 4) if self._frames.raw_bytes else None
+                round(self._frames.stored_bytes / self._frames.raw_bytes, 4)
+                if self._frames.raw_bytes
+                else None
             ),
             "live_port": self.live_port,
             "live_sent": 0 if self._live is None else self._live.sent,

@@ -4,8 +4,8 @@ This is what `vbt up` starts for each service and what each docker compose conta
 loads the graph (``config/sim.toml`` by default, or the JSON `vbt up` writes), checks that NAME
 is one of its services, and runs that service's ``main``: the node on the Zenoh executor until
 SIGINT or SIGTERM (or, with the graph's ``end_with_referee``, until the referee's report:
-services/run_end.py; the referee then exits with the verdict). A bad graph or a service that cannot be built is a clear error (exit 2); a bus
-that cannot be joined exits 1.
+services/run_end.py; the referee then exits with the verdict). A bad graph or a service that
+cannot be built is a clear error (exit 2); a bus that cannot be joined exits 1.
 """
 
 from __future__ import annotations
@@ -48,7 +48,9 @@ def cmd_service(args: argparse.Namespace) -> int:
         if nice:
             os.nice(nice)  # this process yields the CPU to the control path's
         with ExitStack() as stack:
-            watch = watch_for_end(stack, graph.bus, graph.robot, args.name) if graph.end_with_referee else None
+            watch = (
+                watch_for_end(stack, graph.bus, graph.robot, args.name) if graph.end_with_referee else None
+            )
             module.main(graph)
         verdict = None if watch is None else watch.exit_code()
         if args.name == "referee" and verdict is not None:

@@ -61,6 +61,7 @@ from shared.messages import (
     decode,
     encode,
 )
+from shared.pipeline.config import with_port
 from shared.safety import SafetyMode
 
 BACKOFF_START_S = 0.5
@@ -633,6 +634,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help=f"serve the live streams to the Foxglove app (WebSocket; port {FOXGLOVE_PORT} by default)",
     )
     up.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        help="the router's TCP port, instead of the graph's (7447 in config/sim.toml): where it listens and "
+        "where every service connects",
+    )
+    up.add_argument(
         "--foxglove-host",
         default="127.0.0.1",
         help="where the live view listens (0.0.0.0 for a Foxglove app on another machine)",
@@ -663,6 +671,10 @@ def cmd_up(args: argparse.Namespace) -> int:
         graph = graph.with_changes(out_dir=str(out))
         if args.foxglove is not None:
             graph = with_live_view(graph, args.foxglove, args.foxglove_host)
+        if args.port is not None:
+            graph = GraphConfig.model_validate(
+                {**graph.model_dump(mode="json"), "bus": with_port(graph.bus, args.port)}
+            )
         names = parse_only(args.only, graph)
     except ValueError as error:
         print(f"vbt up: {error}", file=sys.stderr)

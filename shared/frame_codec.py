@@ -31,7 +31,12 @@ PNG, SHUFFLED_ZLIB = 1, 2
 _HEADER = struct.Struct("<4sB")
 _PART = struct.Struct("<BIIIB")  # codec, offset, raw length, packed length, item size
 _MIN_PART_BYTES = 1024  # smaller arrays stay in the rest as they are
-_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+_PNG_PARAMS = [
+    cv2.IMWRITE_PNG_COMPRESSION,
+    1,
+    cv2.IMWRITE_PNG_STRATEGY,
+    cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+]
 
 
 class FrameCodecError(ValueError):
@@ -49,8 +54,11 @@ def _arrays(payload: bytes) -> list[dict]:
     return [
         v
         for v in message.values()
-        if isinstance(v, dict) and isinstance(v.get("data"), bytes) and isinstance(v.get("dtype"), str)
-        and isinstance(v.get("shape"), list) and len(v["data"]) >= _MIN_PART_BYTES
+        if isinstance(v, dict)
+        and isinstance(v.get("data"), bytes)
+        and isinstance(v.get("dtype"), str)
+        and isinstance(v.get("shape"), list)
+        and len(v["data"]) >= _MIN_PART_BYTES
     ]
 
 
@@ -112,7 +120,9 @@ def pack(payload: bytes) -> bytes:
         parts.append((offset, len(data), codec, packed, size))
         start = offset + len(data)
     out = [_HEADER.pack(MAGIC, len(parts))]
-    out += [_PART.pack(codec, offset, length, len(packed), size) for offset, length, codec, packed, size in parts]
+    out += [
+        _PART.pack(codec, offset, length, len(packed), size) for offset, length, codec, packed, size in parts
+    ]
     out += [packed for *_, packed, _size in parts]
     cursor = 0
     for offset, length, *_ in parts:

@@ -25,6 +25,7 @@ ROUTER_ENDPOINT = "tcp/router:7447"
 # The graph's services that compose runs: the README's demo (six services and the referee).
 GRAPH_SERVICES = ("bridge", "sensor", "segmenter", "estimator", "controller", "logger", "referee")
 CODE = ("shared", "services", "config")
+HEALTHCHECK = ["CMD", "vbt-healthcheck", "5"]  # deploy/healthcheck.sh: the heartbeat file's age
 NEEDS_COMPOSE = pytest.mark.skipif(
     shutil.which("docker-compose") is None,
     reason="Debian's docker-compose is not installed (apt-get install -y docker-compose, as .ci/run does)",
@@ -53,8 +54,43 @@ def instructions() -> list[tuple[int, str, str]]:
 
 
 def copies() -> list[tuple[int, list[str]]]:
-    """(line number, sources) of each COPY."""
-    return [(n, args.split()[:-1]) for n, kw, args in instructions() if kw == "COPY"]
+    """(line number, sources) of each COPY from the build context (not ``--from`` a stage)."""
+    return [
+        (n, args.split()[:-1])
+        for n, kw, args in instructions()
+        if kw == "COPY" and not args.startswith("--from")
+    ]
+
+
+def build_args() -> dict[str, str]:
+    """The Dockerfile's ARGs and their defaults (the last of each name)."""
+    out = {}
+    for _, kw, args in instructions():
+        if kw == "ARG":
+            name, _, default = args.partition("=")
+            out[name] = default
+    return out
+
+
+def test_dockerfile_takes_the_base_and_compiles_in_a_stage_of_its_own() -> None:
+    steps = instructions()
+    froms = [args for _, kw, args in steps if kw == "FROM"]
+    assert build_args()["BASE"] == "python:3.11-slim" and froms[0].startswith("${BASE}")
+    assert froms[-1] == "${BASE}", "the runtime image starts from the base again: no compiler in it"
+    runs = [args for _, kw, args in steps if kw == "RUN"]
+    compiler = [r for r in runs if "gcc" in r]
+    assert compiler and "services.tools.codegen_cache" in " ".join(runs)
+    last_stage = max(n for n, kw, _ in steps if kw == "FROM")
+    assert not [r for n, kw, r in steps if kw == "RUN" and n > last_stage], (
+        "the runtime stage installs nothing"
+    )
+    runtime_copies = [a for n, kw, a in steps if kw == "COPY" and n > last_stage and a.startswith("--from")]
+    assert any("/opt/vbt/cache" in a for a in runtime_copies), (
+        "the compiled cache goes into the runtime image"
+    )
+    env = " ".join(a for n, kw, a in steps if kw == "ENV" and n > last_stage)
+    assert "VBT_MPC_CACHE_DIR=/opt/vbt/cache" in env and "VBT_HEARTBEAT_FILE=" in env
+    assert "VBT_GIT_COMMIT=${VBT_GIT_COMMIT}" in env
 
 
 def dockerignored(source: str) -> bool:
@@ -82,14 +118,19 @@ def test_dockerfile_installs_dependencies_before_the_code() -> None:
     deps = [(n, args) for n, args in runs if "pyproject.toml" in args and "pip install" in args]
     assert deps, "no RUN installs the dependencies read from pyproject.toml"
     deps_line, deps_run = deps[0]
-    assert "https://download.pytorch.org/whl/cpu" in deps_run, "torch must come from the CPU wheel index"
+    # torch from the CPU wheel index by default (a build argument), or from a wheel in the context.
+    assert "https://download.pytorch.org/whl/cpu" in build_args()["TORCH_INDEX_URL"]
+    assert '--index-url "$TORCH_INDEX_URL"' in deps_run and "/tmp/wheels/torch-" in deps_run
     assert "['project']['dependencies']" in deps_run
     code_lines = [n for n, sources in copies() if set(sources) & set(CODE)]
     assert code_lines and deps_line < min(code_lines), "the code is copied before the dependencies install"
     before = {s for n, sources in copies() if n < deps_line for s in sources}
-    assert before == {"pyproject.toml"}, f"only pyproject.toml may precede the dependency layer, got {before}"
+    assert before == {"pyproject.toml", "deploy/wheels"}, (
+        f"only pyproject.toml and the wheel folder may precede the dependency layer, got {before}"
+    )
     installs = [(n, args) for n, args in runs if re.search(r"pip install --no-deps \.(\s|$)", args)]
-    assert installs and installs[0][0] > max(code_lines), (
+    package_lines = [n for n, sources in copies() if set(sources) & {"shared", "services"}]
+    assert installs and installs[0][0] > max(package_lines), (
         "the code must be installed (--no-deps) after its COPY"
     )
     assert not re.search(r"pip install[^&]*\s-e\s", installs[0][1]), "an editable install leaves out config/"
@@ -162,8 +203,7 @@ def test_every_compose_command_is_a_vbt_subcommand(compose: dict) -> None:
     for name, service in compose["services"].items():
         used.setdefault(service["command"][0], []).append(name)
         health = service["healthcheck"]["test"]
-        if health[:2] == ["CMD", "vbt"]:
-            used.setdefault(health[2], []).append(f"{name}'s health check")
+        assert "vbt" not in health and "python" not in health, f"{name}'s health check starts Python"
     missing = {sub: ", ".join(where[:2]) + (", ..." if len(where) > 2 else "") for sub, where in used.items()}
     missing = {sub: where for sub, where in missing.items() if sub not in known}
     assert not missing, (
@@ -184,14 +224,14 @@ def test_compose_runs_the_graph_through_the_router(compose: dict) -> None:
         runs[command[1]] = name
         assert command[1] in GRAPH_SERVICES, f"`vbt service {command[1]}` is not a service of the graph"
         assert "router" in service["depends_on"], f"{name} does not depend on the router"
-        health = ["CMD", "vbt", "status", "--config", GRAPH, "--require", command[1]]
-        assert service["healthcheck"]["test"] == health, f"{name}'s health check"
-        expected = "on-failure:3" if command[1] == "bridge" else "unless-stopped"
+        assert service["healthcheck"]["test"] == HEALTHCHECK, f"{name}'s health check"
+        # A service that ends cleanly (the run is over) stays down; the referee's status is the verdict.
+        expected = "no" if command[1] == "referee" else "on-failure:3"
         assert service["restart"] == expected, f"{name} restarts {service['restart']!r}, not {expected!r}"
         assert service["image"] == services["router"]["image"], "one image for every program"
     assert sorted(runs) == sorted(GRAPH_SERVICES), "compose must run the six services and the referee"
-    assert services["router"]["restart"] == "unless-stopped"
-    assert "healthcheck" in services["router"]
+    assert services["router"]["restart"] == "on-failure:3"
+    assert services["router"]["healthcheck"]["test"] == HEALTHCHECK
     # Short syntax SOURCE:TARGET[:MODE] (docker-compose config makes SOURCE absolute) or long syntax.
     mounts = [
         tuple(v.split(":")[:2]) if isinstance(v, str) else (v["source"], v["target"])
@@ -217,5 +257,6 @@ def test_compose_graph_connects_to_the_router(compose: dict) -> None:
     assert any(e.endswith(":7447") and not re.search(r"127\.0\.0\.1|localhost", e) for e in listen), (
         f"{GRAPH}: the router must listen on 7447 beyond loopback, got router_listen = {listen}"
     )
+    assert graph.get("end_with_referee") is True, f"{GRAPH}: compose ends when the referee reports"
     in_compose = {s["command"][1] for n, s in compose["services"].items() if n != "router"}
     assert set(graph["nodes"]) == in_compose, f"{GRAPH}'s nodes differ from compose's services"

@@ -171,7 +171,10 @@ def read_recording(
     skipped = []
     for channel_id, channel in summary.channels.items():
         schema = summary.schemas.get(channel.schema_id)
-        if channel.message_encoding not in (MESSAGE_ENCODING, FRAME_ENCODING) or parse_data_key(channel.topic) is None:
+        if (
+            channel.message_encoding not in (MESSAGE_ENCODING, FRAME_ENCODING)
+            or parse_data_key(channel.topic) is None
+        ):
             skipped.append(channel.topic)
             continue
         topics[channel.topic] = schema.name if schema is not None else ""
@@ -194,7 +197,9 @@ def read_recording(
                         try:
                             data = unpack_frame(data)  # the bytes that travelled, exactly
                         except FrameCodecError as error:
-                            raise ReplayError(f"{p}: a packed frame at {message.log_time} ns: {error}") from None
+                            raise ReplayError(
+                                f"{p}: a packed frame at {message.log_time} ns: {error}"
+                            ) from None
                     yield Recorded(
                         channel.topic,
                         "" if schema is None else schema.name,

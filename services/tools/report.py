@@ -111,7 +111,9 @@ class RecordingFile:
 
 def _is_raw(topic: str, encoding: str) -> bool:
     """A channel as the pipeline sent it: ``vbt/<robot>/<service>/<stream>``, msgpack."""
-    return encoding in (MESSAGE_ENCODING, FRAME_ENCODING) and topic.startswith("vbt/") and topic.count("/") == 3
+    return (
+        encoding in (MESSAGE_ENCODING, FRAME_ENCODING) and topic.startswith("vbt/") and topic.count("/") == 3
+    )
 
 
 def _stream_of(topic: str) -> str:

@@ -23,14 +23,17 @@ from typing import Any
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
 from shared.bus import BusError, alive_services, open_session, query_all_health, request
 from shared.messages import Health
+from shared.pipeline.config import with_port
 
 TOOL_TIMEOUT_S = 2.0
 SUPERVISOR = "supervisor"
 
 
-def _tool_graph(path: str | None) -> GraphConfig:
+def _tool_graph(path: str | None, port: int | None = None) -> GraphConfig:
     graph = load_graph(path)
     data = graph.model_dump(mode="json")
+    if port is not None:
+        data["bus"] = with_port(graph.bus, port).model_dump()
     data["bus"]["connect_timeout_s"] = TOOL_TIMEOUT_S  # a tool does not wait for a router forever
     return GraphConfig.model_validate(data)
 
@@ -112,7 +115,7 @@ def _table(status: dict[str, Any]) -> str:
 
 def cmd_status(args: argparse.Namespace) -> int:
     try:
-        graph = _tool_graph(args.config)
+        graph = _tool_graph(args.config, args.port)
         status = collect_status(graph, args.timeout)
     except ValueError as error:
         print(f"vbt status: {error}", file=sys.stderr)
@@ -133,7 +136,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def cmd_resume(args: argparse.Namespace) -> int:
     try:
-        graph = _tool_graph(args.config)
+        graph = _tool_graph(args.config, args.port)
         check_router(graph)
         with open_session(graph.bus, "tool") as session:
             answer = request(session, graph.robot, "controller", "resume", args.timeout)
@@ -164,8 +167,14 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--require", nargs="+", default=None, metavar="NAME", help="exit 1 unless these are alive"
     )
     status.add_argument("--timeout", type=float, default=1.0, help="how long to wait for answers [s]")
+    status.add_argument(
+        "--port", type=int, default=None, help="the router's TCP port (as given to `vbt up --port`)"
+    )
     status.set_defaults(func=cmd_status)
     resume = sub.add_parser("resume", help="let the controller move the arm again after a safety stop")
     resume.add_argument("--config", default=None, help=f"the graph (default config/{DEFAULT_GRAPH.name})")
     resume.add_argument("--timeout", type=float, default=2.0, help="how long to wait for the controller [s]")
+    resume.add_argument(
+        "--port", type=int, default=None, help="the router's TCP port (as given to `vbt up --port`)"
+    )
     resume.set_defaults(func=cmd_resume)

@@ -79,6 +79,21 @@ class BusConfig(Strict):
         return value
 
 
+def with_port(bus: BusConfig, port: int) -> BusConfig:
+    """``bus`` with every endpoint's port (where it connects, listens, and the router listens)
+    replaced by ``port``: one setting for the router's port (`vbt up --port`, `vbt status --port`)."""
+    if not 1 <= port <= 65535:
+        raise ValueError(f"--port: a port is 1 to 65535, got {port}")
+
+    def moved(endpoints: list[str]) -> list[str]:
+        return [re.sub(r":\d+(?=$|[?#])", f":{port}", e, count=1) for e in endpoints]
+
+    data = bus.model_dump()
+    for name in ("connect", "listen", "router_listen"):
+        data[name] = moved(data[name])
+    return BusConfig.model_validate(data)
+
+
 def check_robot_name(name: str) -> str:
     if not ROBOT_NAME.fullmatch(name):
         raise ValueError(
