@@ -207,7 +207,7 @@ def closed_loop(
     finally:
         trial.close()
     wall = trial.wall_time_s
-    simulated = trial.executor.now_ns / 1e9
+    simulated = trial.executor.elapsed_s
     periods = max(simulated * graph.controller.rate_hz, 1.0)
     nodes = {k: v for k, v in times.seconds.items() if "." not in k}
     simulator = sum(nodes.get(k, 0.0) for k in SIMULATOR_NODES)

@@ -60,8 +60,10 @@ class SimTrial:
         self.nodes = {n.service: n for n in built}
         self.referee = self.nodes["referee"]
         assert isinstance(self.referee, RefereeNode)
+        # A recorded run is stamped from its wall-clock start (whole milliseconds), not from 1970.
+        epoch_ns = time.time_ns() // 1_000_000 * 1_000_000 if "logger" in graph.nodes else 0
         self.executor = SimExecutor(
-            built, graph.sim_links(), seed=[self.sim.seed, self.sim.trial, 2], wire=wire
+            built, graph.sim_links(), seed=[self.sim.seed, self.sim.trial, 2], wire=wire, epoch_ns=epoch_ns
         )
         self.wall_time_s = 0.0
 
@@ -84,7 +86,7 @@ class SimTrial:
         self.executor.run(end, stop=lambda: referee.done, after_event=progress)
         if referee.done:
             # The verdict's instant to its end: the logger gets the report the referee just published.
-            self.executor.run(self.executor.now_ns / 1e9)
+            self.executor.run(self.executor.elapsed_s)
         self.wall_time_s += time.perf_counter() - start
 
     def close(self) -> None:

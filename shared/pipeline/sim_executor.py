@@ -54,7 +54,9 @@ class StreamStats:
 
 
 class SimExecutor:
-    """Runs ``nodes`` (in graph order) on simulated time from t = 0."""
+    """Runs ``nodes`` (in graph order) on simulated time from t = 0, which is ``epoch_ns`` on the
+    stamps (0 by default; a recorded run passes its wall-clock start, so that its recording is
+    dated as the run was, not 1970)."""
 
     def __init__(
         self,
@@ -62,7 +64,10 @@ class SimExecutor:
         links: Mapping[str, Link] | None = None,
         seed: int | Sequence[int] = 0,
         wire: bool = False,
+        epoch_ns: int = 0,
     ) -> None:
+        if epoch_ns < 0:
+            raise ValueError(f"epoch_ns must not be negative, got {epoch_ns}")
         names = [n.service for n in nodes]
         if len(set(names)) != len(names):
             raise ValueError(f"two nodes of one service in a graph: {names}")
@@ -71,7 +76,8 @@ class SimExecutor:
         self.links = dict(links or {})
         self.rng = np.random.default_rng(seed)
         self.wire = wire
-        self.now_ns = 0
+        self.epoch_ns = epoch_ns
+        self.now_ns = epoch_ns
         self.stats = StreamStats()
         self._queue: list[tuple[int, int, int, int, Callable[[], None]]] = []
         self._order = 0
@@ -101,7 +107,7 @@ class SimExecutor:
 
     def _schedule_timer(self, index: int, node: Node, tick: int) -> None:
         assert node.rate_hz is not None
-        t_ns = round(tick * NS / node.rate_hz)
+        t_ns = self.epoch_ns + round(tick * NS / node.rate_hz)
 
         def fire() -> None:
             self._publish(node, node.on_timer(self.now_ns))
@@ -167,9 +173,9 @@ class SimExecutor:
             return
         self._started = True
         for node in self.nodes:
-            self._publish(node, node.start(0))
+            self._publish(node, node.start(self.epoch_ns))
         for node in self.nodes:
-            self._publish(node, node.on_graph_ready(0))
+            self._publish(node, node.on_graph_ready(self.epoch_ns))
         for index, node in enumerate(self.nodes):
             if node.rate_hz is not None:
                 self._schedule_timer(index, node, 0)
@@ -180,10 +186,10 @@ class SimExecutor:
         stop: Callable[[], bool] | None = None,
         after_event: Callable[[int], None] | None = None,
     ) -> None:
-        """Process events up to ``until_s`` [s] of simulated time, or until ``stop()`` is true
+        """Process events up to ``until_s`` [s] of simulated time (from the epoch), or until ``stop()`` is true
         (checked after each event); ``after_event(now_ns)`` is called after each event."""
         self.start()
-        until_ns = round(until_s * NS)
+        until_ns = self.epoch_ns + round(until_s * NS)
         while self._queue and self._queue[0][0] <= until_ns:
             t_ns, _, _, _, action = heapq.heappop(self._queue)
             self.now_ns = t_ns
@@ -193,6 +199,11 @@ class SimExecutor:
             if stop is not None and stop():
                 return
         self.now_ns = max(self.now_ns, until_ns)
+
+    @property
+    def elapsed_s(self) -> float:
+        """Simulated time so far [s], from the epoch."""
+        return (self.now_ns - self.epoch_ns) / NS
 
     def request(self, service: str, name: str) -> dict:
         """A request to one node (as `vbt resume` makes over Zenoh), answered at the current time."""
