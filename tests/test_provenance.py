@@ -27,8 +27,17 @@ def test_header_names_the_command_and_every_field() -> None:
         "packages": {"numpy": "2.4.0", "torch": "2.13.0"},
     }
     header = provenance_header("python benchmarks/x.py --write", info)
-    for part in ("`python benchmarks/x.py --write`", "2026-01-02 03:04 UTC", "0123456789ab", "Some CPU",
-                 "2 cores (1 usable)", "load 0.5", "Python 3.11.7", "numpy 2.4.0", "torch 2.13.0"):
+    for part in (
+        "`python benchmarks/x.py --write`",
+        "2026-01-02 03:04 UTC",
+        "0123456789ab",
+        "Some CPU",
+        "2 cores (1 usable)",
+        "load 0.5",
+        "Python 3.11.7",
+        "numpy 2.4.0",
+        "torch 2.13.0",
+    ):
         assert part in header, part
 
 

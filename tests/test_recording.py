@@ -34,6 +34,8 @@ from services.cli import main
 from services.graph import DEFAULT_GRAPH, load_graph
 from services.logger import LoggerConfig, LoggerNode
 from shared.bus import Publisher, alive_services, data_key, open_session, query_health
+from shared.frame_codec import FRAME_ENCODING
+from shared.frame_codec import unpack as unpack_frame
 from shared.messages import (
     MESSAGE_TYPES,
     ContourMeasurement,
@@ -340,13 +342,18 @@ def test_every_channel_reads_back_msgpack_with_its_models_json_schema(long_run: 
             for channel in summary.channels.values():
                 schema = summary.schemas[channel.schema_id]
                 model = streams[channel.topic]
-                assert channel.message_encoding == "msgpack"
+                # Frames are packed without loss (shared/frame_codec.py); the rest as they travelled.
+                packed = model is TactileFrame
+                assert channel.message_encoding == (FRAME_ENCODING if packed else "msgpack")
                 assert (schema.name, schema.encoding) == (model.__name__, "jsonschema")
                 assert MESSAGE_TYPES[schema.name] is model
                 assert json.loads(schema.data) == model.model_json_schema()
             for schema, channel, message in reader.iter_messages():
                 # No jsonschema package here: the model the schema was made from validates it.
-                decoded = decode(MESSAGE_TYPES[schema.name], message.data)
+                data = (
+                    unpack_frame(message.data) if channel.message_encoding == FRAME_ENCODING else message.data
+                )
+                decoded = decode(MESSAGE_TYPES[schema.name], data)
                 assert type(decoded) is streams[channel.topic]
                 assert decoded.header.seq == message.sequence
                 sent_stamp = stamps[channel.topic][message.sequence]

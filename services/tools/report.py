@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from services.tools.report_marks import break_at_gaps, gaps, stop_labels
 from shared.frame_codec import FRAME_ENCODING
 from shared.messages import (
     AppliedTwist,
@@ -937,7 +938,7 @@ def features_figure(runs: Sequence[Run], path: Path, title: str) -> None:
     for ax in axes[-1]:
         ax.set_xlabel("t [s] from the start of the motion")
     fig.suptitle(title, fontsize=10)
-    fig.subplots_adjust(left=0.07, right=0.98, top=0.93, bottom=0.06, hspace=0.12, wspace=0.2)
+    fig.subplots_adjust(left=0.09, right=0.98, top=0.93, bottom=0.06, hspace=0.12, wspace=0.3)
     _save(fig, path)
 
 
@@ -962,9 +963,14 @@ def twist_figure(runs: Sequence[Run], path: Path, title: str) -> None:
                 peak = max(peak, float(np.nanmax(np.abs(a["twist"][:, j]))) * scale)
             if run.has("twist"):
                 c = run.series["twist"]
+                down = gaps(c["t"])  # the controller sent nothing: not drawn across, marked
+                t_c, twist_c = break_at_gaps(c["t"], c["twist"][:, j], down)
+                for k, (a, b) in enumerate(down):
+                    label = "no commands (controller down)" if j == 0 and k == 0 and run is runs[0] else None
+                    ax.axvspan(a, b, facecolor="none", edgecolor="0.4", hatch="xx", lw=0, label=label)
                 ax.plot(
-                    c["t"],
-                    c["twist"][:, j] * scale,
+                    t_c,
+                    twist_c * scale,
                     color=colour,
                     lw=0.8,
                     ls="--",
@@ -973,9 +979,10 @@ def twist_figure(runs: Sequence[Run], path: Path, title: str) -> None:
                 )
                 peak = max(peak, float(np.nanmax(np.abs(c["twist"][:, j]))) * scale)
                 if j == 0:
+                    t_d, v_xd = break_at_gaps(c["t"], c["v_xd"], down)
                     ax.plot(
-                        c["t"],
-                        c["v_xd"] * scale,
+                        t_d,
+                        v_xd * scale,
                         color="k",
                         lw=0.7,
                         ls=":",
@@ -994,14 +1001,17 @@ def twist_figure(runs: Sequence[Run], path: Path, title: str) -> None:
             ax.axhline(hi, color="tab:red", lw=0.8, ls="--")
         ax.set_ylabel(f"{name} [{unit}]")
         _mark_events(ax, runs)
-        ax.legend(fontsize=6, loc="upper right")
+        if j == 0:  # v_x's legend is the long one: above its plot, not over the data
+            ax.legend(fontsize=6, loc="lower left", bbox_to_anchor=(0.0, 1.02), ncol=3, frameon=False)
+        else:
+            ax.legend(fontsize=6, loc="upper right", framealpha=0.6)
     handles = _event_handles(runs)
     if handles:
-        fig.legend(handles=handles, loc="upper left", fontsize=7, ncol=2)
+        fig.legend(handles=handles, loc="upper right", fontsize=7, ncol=2)
     for ax in axes[-1]:
         ax.set_xlabel("t [s] from the start of the motion")
     fig.suptitle(title + " (twist of the sensor in C)", fontsize=10)
-    fig.subplots_adjust(left=0.07, right=0.98, top=0.92, bottom=0.08, hspace=0.12, wspace=0.2)
+    fig.subplots_adjust(left=0.08, right=0.98, top=0.86, bottom=0.08, hspace=0.12, wspace=0.22)
     _save(fig, path)
 
 
@@ -1054,8 +1064,10 @@ def safety_figure(runs: Sequence[Run], path: Path, title: str) -> None:
                     start = k
         else:
             ax.text(0.0, y, "  no safety states recorded", va="center", fontsize=8)
-        for stop in run.stops:
-            ax.annotate(stop.reason, (stop.start_s, y + 0.32), fontsize=7, color=STOP_COLOUR, rotation=20)
+        labels = stop_labels([(stop.start_s, stop.reason) for stop in run.stops], run.t_end_s)
+        for k, (t_stop, text) in enumerate(labels):
+            # Alternating heights: neighbouring labels of different reasons do not overlap.
+            ax.annotate(text, (t_stop, y + 0.32 + 0.12 * (k % 2)), fontsize=7, color=STOP_COLOUR)
         for push in run.pushes:
             ax.broken_barh(
                 [(push.start_s, push.duration_s)],

@@ -186,8 +186,8 @@ class SimExecutor:
         stop: Callable[[], bool] | None = None,
         after_event: Callable[[int], None] | None = None,
     ) -> None:
-        """Process events up to ``until_s`` [s] of simulated time (from the epoch), or until ``stop()`` is true
-        (checked after each event); ``after_event(now_ns)`` is called after each event."""
+        """Process events up to ``until_s`` [s] of simulated time (from the epoch), or until
+        ``stop()`` is true (checked after each event); ``after_event(now_ns)`` is called after each event."""
         self.start()
         until_ns = self.epoch_ns + round(until_s * NS)
         while self._queue and self._queue[0][0] <= until_ns:
