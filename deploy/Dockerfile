@@ -10,9 +10,10 @@
 #                   is installed from the wheel there (its own dependencies from the index)
 #   VBT_GIT_COMMIT  the commit the image is built from, written into every recording's metadata
 #
-# Stages: `deps` (the Python packages, in /opt/venv), `build` (adds a C compiler and compiles the
-# generated C of the MPC, the EKF and the simulated arm into the cache the services read), and the
-# runtime image: the base with /opt/venv and the compiled cache, and no compiler.
+# Stages: `deps` (the dependencies, in /opt/venv), `build` (the code, a C compiler, and the generated
+# C of the MPC, the EKF and the simulated arm compiled into the cache the services read), and the
+# runtime image: the base, /opt/venv, the code and the compiled cache, and no compiler. Editing the
+# code rebuilds the small layers only.
 ARG BASE=python:3.11-slim
 
 FROM ${BASE} AS deps
@@ -38,6 +39,10 @@ open('/tmp/requirements.txt', 'w').write('\n'.join(d for d in deps if not is_tor
  && pip install -r /tmp/requirements.txt \
  && rm -rf /tmp/torch.txt /tmp/requirements.txt /tmp/wheels
 
+FROM deps AS build
+# A C compiler for this stage only: the generated C is compiled here, once, for every container.
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
+ && rm -rf /var/lib/apt/lists/*
 # The code, installed without dependencies and not editable: the installed copy carries the
 # config (package vbt_config), the segmenter's weights and data.
 COPY README.md ./
@@ -45,11 +50,6 @@ COPY shared ./shared
 COPY services ./services
 COPY config ./config
 RUN pip install --no-deps . && rm -rf build ./*.egg-info
-
-FROM deps AS build
-# A C compiler for this stage only: the generated C is compiled here, once, for every container.
-RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
- && rm -rf /var/lib/apt/lists/*
 ENV VBT_MPC_CACHE_DIR=/opt/vbt/cache
 # Fails the build if any library cannot be built (no container may run the slow path).
 RUN python -m services.tools.codegen_cache --config config/compose.toml
@@ -59,11 +59,16 @@ ARG VBT_GIT_COMMIT=unknown
 ENV PYTHONUNBUFFERED=1 PATH=/opt/venv/bin:$PATH VBT_MPC_CACHE_DIR=/opt/vbt/cache \
     VBT_GIT_COMMIT=${VBT_GIT_COMMIT} VBT_HEARTBEAT_FILE=/tmp/vbt-heartbeat
 WORKDIR /opt/vbt
-COPY --from=build /opt/venv /opt/venv
-COPY --from=build /opt/vbt/cache /opt/vbt/cache
-# config/ stays here, for the `--config config/compose.toml` paths, relative to this folder;
-# recordings are written under /opt/vbt/runs: mount a volume there to keep them.
+COPY --from=deps /opt/venv /opt/venv
+# The code as the build stage installed it (pure Python: no compiler needed); config/ stays here
+# too, for the `--config config/compose.toml` paths, relative to this folder. Recordings are
+# written under /opt/vbt/runs: mount a volume there to keep them.
+COPY README.md pyproject.toml ./
+COPY shared ./shared
+COPY services ./services
 COPY config ./config
+RUN pip install --no-deps . && rm -rf build ./*.egg-info ./shared ./services
+COPY --from=build /opt/vbt/cache /opt/vbt/cache
 COPY deploy/healthcheck.sh /usr/local/bin/vbt-healthcheck
 ENTRYPOINT ["vbt"]
 CMD ["--help"]

@@ -81,9 +81,8 @@ def test_dockerfile_takes_the_base_and_compiles_in_a_stage_of_its_own() -> None:
     compiler = [r for r in runs if "gcc" in r]
     assert compiler and "services.tools.codegen_cache" in " ".join(runs)
     last_stage = max(n for n, kw, _ in steps if kw == "FROM")
-    assert not [r for n, kw, r in steps if kw == "RUN" and n > last_stage], (
-        "the runtime stage installs nothing"
-    )
+    runtime_runs = [r for n, kw, r in steps if kw == "RUN" and n > last_stage]
+    assert not [r for r in runtime_runs if "apt-get" in r or "gcc" in r], "no compiler in the runtime image"
     runtime_copies = [a for n, kw, a in steps if kw == "COPY" and n > last_stage and a.startswith("--from")]
     assert any("/opt/vbt/cache" in a for a in runtime_copies), (
         "the compiled cache goes into the runtime image"
@@ -130,10 +129,10 @@ def test_dockerfile_installs_dependencies_before_the_code() -> None:
     )
     installs = [(n, args) for n, args in runs if re.search(r"pip install --no-deps \.(\s|$)", args)]
     package_lines = [n for n, sources in copies() if set(sources) & {"shared", "services"}]
-    assert installs and installs[0][0] > max(package_lines), (
-        "the code must be installed (--no-deps) after its COPY"
-    )
-    assert not re.search(r"pip install[^&]*\s-e\s", installs[0][1]), "an editable install leaves out config/"
+    assert len(installs) == 2, "the code is installed in the build stage and in the runtime image"
+    for (line, install), before_line in zip(installs, sorted(package_lines)[1::2], strict=True):
+        assert line > before_line, "the code must be installed (--no-deps) after its COPY"
+        assert not re.search(r"pip install[^&]*\s-e\s", install), "an editable install leaves out config/"
 
 
 def test_dockerfile_pins_torch_as_pyproject_does() -> None:

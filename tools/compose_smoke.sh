@@ -13,7 +13,8 @@
 #   SMOKE_MAX_MB_PER_S the recording's largest size per second of run (default 2)
 #
 # Checks: (1) the image builds and `up` ends by itself within SMOKE_TIMEOUT_S; (2) its exit status
-# (--exit-code-from referee) is the verdict the recording's report gives (0: completed); (3) every
+# (--exit-code-from referee) is the referee's verdict, 0 (the contour completed), as the recording's
+# report says; (3) every
 # container exited, none restarted, none logged "code generation off" (the compiled fast path);
 # (4) every service was healthy in its last checks, and a healthcheck costs at most 50 ms; (5) the
 # recording ended cleanly (summary and footer), holds the referee's report and the build's commit,
@@ -28,6 +29,8 @@ log=runs/compose-smoke.log
 if docker compose version >/dev/null 2>&1; then compose=(docker compose); else compose=(docker-compose); fi
 dc() { "${compose[@]}" -p "$project" "$@"; }
 fail() { echo "compose_smoke: FAILED: $*" >&2; exit 1; }
+failures=0
+check_failed() { echo "compose_smoke: FAILED: $*" >&2; failures=$((failures + 1)); }
 cleanup() { dc down --remove-orphans >/dev/null 2>&1 || true; }
 trap cleanup EXIT
 
@@ -44,11 +47,12 @@ fi
 mkdir -p runs "$out"
 before=$(ls "$out"/*.mcap 2>/dev/null | sort)
 echo "compose_smoke: building (BASE=$BASE${TORCH_WHEELS:+, torch from $TORCH_WHEELS}, commit $VBT_GIT_COMMIT)"
-dc build >"$log" 2>&1 || { tail -n 30 "$log" >&2; fail "the image did not build (log: $log)"; }
+# One build: every service runs the same image (vbt-mpc:latest), so the router's build is theirs.
+dc build router >"$log" 2>&1 || { tail -n 30 "$log" >&2; fail "the image did not build (log: $log)"; }
 
 echo "compose_smoke: docker compose up (at most $timeout_s s)"
 t0=$(date +%s)
-timeout "$timeout_s" "${compose[@]}" -p "$project" up --exit-code-from referee --no-color >>"$log" 2>&1
+timeout "$timeout_s" "${compose[@]}" -p "$project" up --no-build --exit-code-from referee --no-color >>"$log" 2>&1
 rc=$?
 wall_s=$(( $(date +%s) - t0 ))
 echo "compose_smoke: up ended after $wall_s s with exit status $rc"
@@ -58,19 +62,20 @@ echo "compose_smoke: up ended after $wall_s s with exit status $rc"
 for c in $(dc ps -q); do
   name=$(docker inspect -f '{{.Name}}' "$c")
   state=$(docker inspect -f '{{.State.Status}} {{.RestartCount}}' "$c")
-  [ "${state%% *}" = exited ] || fail "$name is ${state%% *}, not exited"
-  [ "${state##* }" = 0 ] || fail "$name restarted ${state##* } times"
+  [ "${state%% *}" = exited ] || check_failed "$name is ${state%% *}, not exited"
+  [ "${state##* }" = 0 ] || check_failed "$name restarted ${state##* } times"
   # (4) the healthchecks: at least one success, each at most 50 ms.
   docker inspect -f '{{json .State.Health}}' "$c" >"runs/compose-smoke-health-${name#/}.json"
 done
-grep -q "code generation off" "$log" && fail "a service logged \"code generation off\" (log: $log)"
+grep -q "code generation off" "$log" && check_failed "a service logged \"code generation off\" (log: $log)"
 referee=$(dc ps -q referee)
 verdict=$(docker inspect -f '{{.State.ExitCode}}' "$referee")
-[ "$rc" = "$verdict" ] || fail "up's exit status $rc is not the referee's $verdict"
+[ "$rc" = "$verdict" ] || check_failed "up's exit status $rc is not the referee's $verdict"
+[ "$verdict" = 0 ] || check_failed "the referee's verdict is $verdict: the contour was not completed (its reason below)"
 
 after=$(ls "$out"/*.mcap 2>/dev/null | sort)
 recording=$(comm -13 <(echo "$before") <(echo "$after") | tail -n 1)
-[ -n "$recording" ] || fail "no new recording in $out"
+[ -n "$recording" ] || fail "no new recording in $out ($failures other check(s) failed)"
 echo "compose_smoke: recording $recording ($(du -h "$recording" | cut -f1))"
 
 # (2), (4), (5), (6) with the image's own tools: `vbt info`, `vbt report`, and a check of their JSON.
@@ -78,7 +83,7 @@ docker run --rm -i -v "$PWD/runs:/opt/vbt/runs" --entrypoint sh vbt-mpc:latest -
   vbt info --json '$recording' > runs/compose-smoke-info.json &&
   vbt report '$recording' --out runs/compose-smoke-report > /dev/null &&
   python - '$verdict' '$VBT_GIT_COMMIT' '$max_mb_per_s' runs/compose-smoke-health-*.json" <<'PY' \
-  || fail "the recording's checks (above)"
+  || check_failed "the recording's checks (above)"
 import json, sys
 from datetime import datetime
 verdict, commit, max_mb_per_s, health_files = int(sys.argv[1]), sys.argv[2], float(sys.argv[3]), sys.argv[4:]
@@ -136,4 +141,5 @@ for p in problems:
     print(f"compose_smoke: {p}", file=sys.stderr)
 sys.exit(1 if problems else 0)
 PY
+[ "$failures" = 0 ] || { echo "compose_smoke: $failures check(s) failed (log: $log)" >&2; exit 1; }
 echo "compose_smoke: passed (verdict $verdict)"
