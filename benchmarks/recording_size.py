@@ -6,7 +6,7 @@ process on simulated time, the S-shape trial 1, for ``--seconds`` of run, once p
 - ``default``: the frames packed without loss (PNG and zlib), their Foxglove views at 1 Hz;
 - ``raw+views``: the frames as they travelled and a view of every one (the former default);
 - ``raw``: the frames as they travelled, no frame views;
-- ``5hz``: packed, at most 5 frames a second recorded (``frames_hz = 5``).
+- ``10hz``, ``5hz``: packed, at most 10 or 5 frames a second recorded (``frames_hz``).
 
 Each run's file size over its span of log time is its MB per second (and per minute) of run; the
 frames' packed share of their raw bytes is the logger's ``frames_stored_share``. The simulated
@@ -36,6 +36,7 @@ SETTINGS: dict[str, dict[str, object]] = {
     "default": {},
     "raw+views": {"frames": "raw", "frame_views_hz": None},
     "raw": {"frames": "raw", "frame_views_hz": 0.0},
+    "10hz": {"frames_hz": 10.0},
     "5hz": {"frames_hz": 5.0},
 }
 

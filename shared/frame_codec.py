@@ -5,8 +5,10 @@ float32 depth per 320 x 240 frame, some 8 MB/s at 15 Hz. The camera noise defeat
 compressor (LZ4 and zlib keep 80-100 % of the RGB); PNG's row filters with Huffman coding keep
 about half, at a few milliseconds a frame. ``pack`` finds the frame's arrays in the msgpack bytes
 and replaces each by its compressed form: uint8 images (H x W x 3 or H x W) as PNG, any other
-array (the depth map) as zlib of its bytes regrouped by significance (the exponent bytes of
-neighbouring floats are alike and compress; interleaved with the mantissas, they do not).
+2-D map of 32-bit values (the depth) as its 2-D second difference, modulo 2**32 (a smooth
+surface leaves small residuals), any other array as its bytes; both regrouped by significance
+(the high bytes of neighbouring values are alike and compress; interleaved with the low ones, they
+do not) and zlib-compressed.
 Everything else of the message is kept as it is. ``unpack`` puts the decoded bytes back at their
 offsets: the result is the original payload, bit for bit, so a replay publishes what was sent.
 
@@ -27,7 +29,7 @@ import numpy as np
 
 FRAME_ENCODING = "msgpack+vbt-frame"
 MAGIC = b"VBF1"
-PNG, SHUFFLED_ZLIB = 1, 2
+PNG, SHUFFLED_ZLIB, PLANAR_ZLIB = 1, 2, 3
 _HEADER = struct.Struct("<4sB")
 _PART = struct.Struct("<BIIIB")  # codec, offset, raw length, packed length, item size
 _MIN_PART_BYTES = 1024  # smaller arrays stay in the rest as they are
@@ -77,6 +79,17 @@ def _encode(array: dict) -> tuple[int, bytes, int] | None:
         ok, png = cv2.imencode(".png", image, _PNG_PARAMS)
         return (PNG, png.tobytes(), 1) if ok else None
     size = dtype.itemsize
+    if size == 4 and len(shape) == 2 and min(shape) >= 1:
+        # A 2-D map of 32-bit values (the depth): each value's bits less the plane through its
+        # three neighbours (the 2-D second difference, modulo 2**32: exactly invertible by two
+        # cumulative sums); a smooth surface leaves small residuals, whose high bytes are zero.
+        x = np.frombuffer(data, np.uint32).reshape(shape)
+        r = x.copy()
+        r[:, 1:] -= x[:, :-1]
+        r[1:, :] -= r[:-1, :].copy()
+        planes = r.view(np.uint8).reshape(-1, 4).T.tobytes()
+        header = struct.pack("<II", *shape)
+        return PLANAR_ZLIB, header + zlib.compress(planes, 1), size
     planes = np.frombuffer(data, np.uint8).reshape(-1, size).T.tobytes()
     return SHUFFLED_ZLIB, zlib.compress(planes, 1), size
 
@@ -87,6 +100,18 @@ def _decode(codec: int, packed: bytes, length: int, size: int) -> bytes:
         if image is None:
             raise FrameCodecError("a PNG part does not decode")
         raw = image.tobytes()
+    elif codec == PLANAR_ZLIB:
+        if len(packed) < 8:
+            raise FrameCodecError("a planar part is cut short")
+        rows, cols = struct.unpack_from("<II", packed)
+        try:
+            planes = zlib.decompress(packed[8:])
+        except zlib.error as error:
+            raise FrameCodecError(f"a planar part does not decompress: {error}") from None
+        if rows * cols * 4 != len(planes) or size != 4:
+            raise FrameCodecError("a planar part's shape does not match its bytes")
+        r = np.frombuffer(planes, np.uint8).reshape(4, -1).T.copy().view(np.uint32).reshape(rows, cols)
+        raw = np.cumsum(np.cumsum(r, axis=1, dtype=np.uint32), axis=0, dtype=np.uint32).tobytes()
     elif codec == SHUFFLED_ZLIB:
         try:
             planes = zlib.decompress(packed)

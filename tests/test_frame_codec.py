@@ -35,6 +35,12 @@ def test_a_rendered_frame_comes_back_byte_for_byte_and_smaller(seed: int, contac
     assert len(packed) < 0.35 * len(payload), f"{len(packed)} of {len(payload)} bytes"
 
 
+def special_floats(n: int) -> bytes:
+    values = np.random.default_rng(5).normal(0.02, 1e-4, n).astype(np.float32)
+    values[::7], values[::11], values[::13] = np.inf, np.nan, -0.0
+    return values.tobytes()
+
+
 def test_any_bytes_come_back_as_they_were() -> None:
     rng = np.random.default_rng(3)
     odd = [
@@ -48,6 +54,8 @@ def test_any_bytes_come_back_as_they_were() -> None:
         msgpack.packb({"rgb": {"dtype": "|u1", "shape": [41, 40, 3], "data": rng.bytes(4800)}}),  # shape lies
         msgpack.packb({"a": {"dtype": "<f8", "shape": [300], "data": rng.bytes(2400)}, "b": 1}),
         msgpack.packb({"x": {"dtype": "bogus", "shape": [2048], "data": rng.bytes(2048)}}),
+        msgpack.packb({"d": {"dtype": "<f4", "shape": [20, 30], "data": special_floats(600)}}),
+        msgpack.packb({"d": {"dtype": "<i4", "shape": [1, 600], "data": rng.bytes(2400)}}),
     ]
     for payload in odd:
         assert unpack(pack(payload)) == payload
