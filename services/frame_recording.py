@@ -3,7 +3,8 @@
 Settings, in the graph's ``[logger]`` table:
 
 - ``frames = "png"`` (the default): each frame packed without loss (``shared/frame_codec.py``: the
-  RGB as PNG, the depth map as zlib), about a fifth of its size, on a channel whose message
+  RGB as PNG, the depth map as zlib of its second differences; benchmarks/recording_size.py
+  measures the sizes), on a channel whose message
   encoding is ``FRAME_ENCODING``; readers (``shared/recording.py``, `vbt replay`) unpack it to the
   bytes that travelled, so a replay is byte-exact. ``frames = "raw"``: the msgpack as it travelled.
 - ``frames_hz``: at most this many frames a second recorded (None, the default: every one); a

@@ -390,7 +390,11 @@ class LoggerNode(Node):
         log_time_ns = min(max(log_time_ns, 0), MAX_U64)
         if not 0 <= publish_time_ns <= MAX_U64:
             publish_time_ns = log_time_ns
-        views = self._make_views(stream, payload, publish_time_ns, seq)
+        model = self._model(stream)
+        # A frame's views are made only where they go: live, or into the file when due.
+        file_views = self.config.views and self._frames.views_due(model, log_time_ns)
+        made = file_views or self._live is not None or not self._frames.is_frame(model)
+        views = self._make_views(stream, payload, publish_time_ns, seq) if made else []
         if self._live is not None:
             self._send_live(views, log_time_ns)  # before the file: a full disk does not stop it
         if self._writer is None:
@@ -400,12 +404,11 @@ class LoggerNode(Node):
                 self.unwritten += 1
                 return
             self._reopen(log_time_ns)
-        model = self._model(stream)
         stored = self._frames.store(model, payload, log_time_ns)
         if stored is None:
             return  # a frame beyond frames_hz (counted)
         payload = stored
-        if not self.config.views or not self._frames.views_due(model, log_time_ns):
+        if not file_views:
             views = []
         record_bytes = (
             MESSAGE_RECORD_BYTES + len(payload) + sum(MESSAGE_RECORD_BYTES + len(v.data) for v in views)
