@@ -25,7 +25,15 @@ from contextlib import ExitStack
 import zenoh
 
 from services.referee import COMPLETED
-from shared.bus import AliveWatcher, RawSample, data_key, log, open_session, subscribe_robot
+from shared.bus import (
+    AliveWatcher,
+    RawSample,
+    data_key,
+    log,
+    open_session,
+    set_watchdog_status,
+    subscribe_robot,
+)
 from shared.messages import LogLevel, MessageError, TrialReport, decode
 from shared.pipeline.config import BusConfig
 
@@ -91,8 +99,16 @@ class ReportWatch:
 
 def watch_for_end(stack: ExitStack, bus: BusConfig, robot: str, service: str) -> ReportWatch:
     """A watch on a session of its own (closed with ``stack``) that stops this process after the
-    report; ``service`` picks the delay."""
-    watch = ReportWatch(robot, EXIT_DELAY_S.get(service, DEFAULT_EXIT_DELAY_S), signal_self)
+    report; ``service`` picks the delay. The referee's process keeps its verdict as its exit
+    status even if its closing hangs and the exit watchdog ends it."""
+
+    def stop() -> None:
+        code = watch.exit_code()
+        if service == "referee" and code is not None:
+            set_watchdog_status(code)
+        signal_self()
+
+    watch = ReportWatch(robot, EXIT_DELAY_S.get(service, DEFAULT_EXIT_DELAY_S), stop)
     session = stack.enter_context(open_session(bus, "tool"))
     subscriber = subscribe_robot(session, robot, watch.on_sample, pattern="referee/report")
     stack.callback(subscriber.close)

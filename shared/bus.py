@@ -422,10 +422,21 @@ _watchdog_started = False
 EXIT_DEADLINE_S = 3.0
 
 
+_exit_status = 0  # what the watchdog's os._exit says (set_watchdog_status)
+
+
+def set_watchdog_status(code: int) -> None:
+    """The exit status of a process the exit watchdog ends (0 by default): a process whose status
+    means something (the referee's verdict) keeps it even if its closing hangs."""
+    global _exit_status
+    _exit_status = code
+
+
 def exit_watchdog(seconds: float = EXIT_DEADLINE_S) -> None:
     """Make sure a stopping process is gone within ``seconds``: a daemon thread ends it with
-    os._exit(0) if closing the session hangs (seen when a router and all its clients get SIGTERM
-    at the same instant, as when their supervisor is killed). Started once; call it on a stop."""
+    os._exit (status 0, or set_watchdog_status's) if closing the session hangs (seen when a
+    router and all its clients get SIGTERM at the same instant, as when their supervisor is
+    killed). Started once; call it on a stop."""
     global _watchdog_started
     if _watchdog_started:
         return
@@ -434,7 +445,7 @@ def exit_watchdog(seconds: float = EXIT_DEADLINE_S) -> None:
     def watch() -> None:
         time.sleep(seconds)
         log(f"still closing after {seconds:g} s: exiting now", LogLevel.WARNING)
-        os._exit(0)
+        os._exit(_exit_status)
 
     threading.Thread(target=watch, name="exit-watchdog", daemon=True).start()
 

@@ -135,3 +135,31 @@ def test_a_service_writes_its_heartbeat_while_it_runs(
     with running([Idle(rate_hz=10.0)], robot, bus, ["bridge"]):
         assert wait_until(lambda: path.exists() and path.read_text().startswith("ready"), 20.0)
     assert path.read_text() == "stopped bridge\n"
+
+
+def test_the_referees_verdict_survives_the_exit_watchdog(monkeypatch: pytest.MonkeyPatch) -> None:
+    from shared import bus as bus_module
+
+    statuses = []
+    monkeypatch.setattr(run_end, "signal_self", lambda: statuses.append(bus_module._exit_status))
+    monkeypatch.setattr(bus_module, "_exit_status", 0)
+    with ExitStack() as stack:
+        monkeypatch.setattr(run_end, "open_session", lambda bus, role: _NullSession())
+        monkeypatch.setattr(run_end, "subscribe_robot", lambda *a, **k: _NullSubscriber())
+        watch = watch_for_end(stack, BusConfig(), "sim", "referee")
+        watch.delay_s = 0.0
+        watch.on_sample(RawSample(data_key("sim", "referee", "report"), encode(report("time limit")), 0))
+        assert wait_until(lambda: statuses == [1], 5.0)
+
+
+class _NullSession:
+    def __enter__(self) -> _NullSession:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+class _NullSubscriber:
+    def close(self) -> None:
+        return None
