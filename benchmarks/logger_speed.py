@@ -246,8 +246,14 @@ def main() -> int:
     data = load_graph(DEFAULT_GRAPH).model_dump(mode="json")
     data["robot"] = robot
     data["bus"] = {"mode": "client", "connect": [endpoint], "connect_timeout_s": 10.0}
-    # Every frame's view (frame_views_hz unset), the heaviest load, so that each raw message has its view.
-    data["logger"] |= {"out_dir": str(work / "rec"), "views": not args.no_views, "frame_views_hz": None}
+    # Every frame and its view (frames_hz, frame_views_hz unset): the heaviest load, and each raw
+    # message has its view.
+    data["logger"] |= {
+        "out_dir": str(work / "rec"),
+        "views": not args.no_views,
+        "frames_hz": None,
+        "frame_views_hz": None,
+    }
     graph_path = work / "graph.json"
     graph_path.write_text(json.dumps(data))
     load_graph(graph_path)

@@ -3,10 +3,11 @@
 Runs the image-level graph (``config/sim.toml``: frames rendered at 15 Hz and segmented) in one
 process on simulated time, the S-shape trial 1, for ``--seconds`` of run, once per logger setting:
 
-- ``default``: the frames packed without loss (PNG and zlib), their Foxglove views at 1 Hz;
-- ``raw+views``: the frames as they travelled and a view of every one (the former default);
-- ``raw``: the frames as they travelled, no frame views;
-- ``10hz``, ``5hz``: packed, at most 10 or 5 frames a second recorded (``frames_hz``).
+- ``default``: the frames packed without loss (PNG and zlib), every second one (``frames_hz =
+  7.5``), their Foxglove views one every 5 s;
+- ``every-frame``: the same with every frame recorded;
+- ``raw+views``: every frame as it travelled and a view of every one (the former default);
+- ``5hz``: packed, at most 5 frames a second recorded.
 
 Each run's file size over its span of log time is its MB per second (and per minute) of run; the
 frames' packed share of their raw bytes is the logger's ``frames_stored_share``. The simulated
@@ -34,9 +35,8 @@ from shared.recording import info  # noqa: E402
 DOC = ROOT / "docs" / "deploy.md"
 SETTINGS: dict[str, dict[str, object]] = {
     "default": {},
-    "raw+views": {"frames": "raw", "frame_views_hz": None},
-    "raw": {"frames": "raw", "frame_views_hz": 0.0},
-    "10hz": {"frames_hz": 10.0},
+    "every-frame": {"frames_hz": None},
+    "raw+views": {"frames": "raw", "frames_hz": None, "frame_views_hz": None},
     "5hz": {"frames_hz": 5.0},
 }
 

@@ -7,10 +7,12 @@ Settings, in the graph's ``[logger]`` table:
   measures the sizes), on a channel whose message
   encoding is ``FRAME_ENCODING``; readers (``shared/recording.py``, `vbt replay`) unpack it to the
   bytes that travelled, so a replay is byte-exact. ``frames = "raw"``: the msgpack as it travelled.
-- ``frames_hz``: at most this many frames a second recorded (None, the default: every one); a
-  replay then has only those.
+- ``frames_hz``: at most this many frames a second recorded (default 7.5: every second frame of
+  the GelSight Mini's 15 Hz, which keeps a simulated run's recording, depth maps included, under
+  2 MB per second; a value above the sensor's rate, or None, records every frame); a replay then
+  has only those, each byte for byte.
 - ``frame_views_hz``: the Foxglove views of the frames (``/sensor/frame/rgb`` and ``/depth``,
-  ``foxglove.RawImage``, uncompressed) at most this often in the file (default 1 Hz; 0: none;
+  ``foxglove.RawImage``, uncompressed) at most this often in the file (default 0.2 Hz; 0: none;
   None: every frame). The live view, when served, gets every frame whatever this says.
 """
 

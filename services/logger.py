@@ -19,7 +19,7 @@ time; each file is complete in itself: the metadata again, every channel and sch
 
 Views (``views``, on by default): beside the raw channels, the Foxglove app's view of the same
 messages, which it opens with no extension (``shared/foxglove_views.py``; the frames' views at most
-``frame_views_hz``, 1 Hz by default: services/frame_recording.py): ``/<service>/<stream>``
+``frame_views_hz``, one every 5 s by default: services/frame_recording.py): ``/<service>/<stream>``
 as JSON with a JSON Schema (measurements, estimates, twists, applied twists, safety states, joint
 states, health, the referee's status and report), the tactile frames as ``foxglove.RawImage``
 (``/sensor/frame/rgb``, ``/sensor/frame/depth``), the sensor pose as ``foxglove.FrameTransforms``
@@ -106,10 +106,11 @@ class LoggerConfig(NodeConfig):
     foxglove_port: int | None = Field(None, ge=0, le=65535)  # serve the views live (0: a free port)
     foxglove_host: str = "127.0.0.1"  # "0.0.0.0" for a Foxglove app on another machine
     # Tactile frames (services/frame_recording.py): packed without loss, or as they travelled; at
-    # most frames_hz of them (None: all); their Foxglove views at most frame_views_hz (0: none).
+    # most frames_hz of them (a large value: all; the default keeps a recording under 2 MB per
+    # second of run); their Foxglove views at most frame_views_hz (0: none).
     frames: FrameStorage = "png"
-    frames_hz: float | None = Field(None, gt=0.0)
-    frame_views_hz: float | None = Field(1.0, ge=0.0)
+    frames_hz: float | None = Field(7.5, gt=0.0)  # every second frame of a 15 Hz sensor
+    frame_views_hz: float | None = Field(0.2, ge=0.0)
 
 
 @dataclass

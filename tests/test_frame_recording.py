@@ -50,7 +50,7 @@ def record(graph: GraphConfig, seconds: float) -> tuple[Path, list[bytes], list[
 
 
 def test_frames_are_packed_and_read_back_byte_for_byte(tmp_path: Path) -> None:
-    path, frames, joints = record(logger_graph(tmp_path), 2.0)
+    path, frames, joints = record(logger_graph(tmp_path, frames_hz=None, frame_views_hz=1.0), 2.0)
     summary = info(path)
     encodings = {c.topic: c.message_encoding for c in summary.channels}
     assert encodings["vbt/sim/sensor/frame"] == FRAME_ENCODING
@@ -65,13 +65,23 @@ def test_frames_are_packed_and_read_back_byte_for_byte(tmp_path: Path) -> None:
     assert [r.data for r in messages(["vbt/sim/sensor/frame"])] == frames
     # Stored once and small: the frames' raw bytes dominate the input, not the file.
     assert path.stat().st_size < 0.4 * sum(len(f) for f in frames)
-    # The frames' Foxglove views at 1 Hz by default: two seconds, two or three of each.
+    # The frames' Foxglove views at 1 Hz: two seconds, two or three of each.
     counts = {c.topic: c.messages for c in summary.channels}
     assert 2 <= counts["/sensor/frame/rgb"] <= 3
 
 
+def test_by_default_every_second_frame_is_kept_and_a_view_every_5_s(tmp_path: Path) -> None:
+    path, frames, _ = record(logger_graph(tmp_path), 6.0)
+    kept = [m.data for m in RecordingReader(path).messages() if m.topic == "vbt/sim/sensor/frame"]
+    assert kept == frames[::2]  # 15 Hz sent, 7.5 Hz kept, each byte for byte
+    counts = {c.topic: c.messages for c in info(path).channels}
+    assert 1 <= counts["/sensor/frame/rgb"] <= 2
+
+
 def test_raw_frames_a_lower_rate_and_no_views_are_options(tmp_path: Path) -> None:
-    raw, frames, _ = record(logger_graph(tmp_path / "raw", frames="raw", frame_views_hz=None), 1.0)
+    raw, frames, _ = record(
+        logger_graph(tmp_path / "raw", frames="raw", frames_hz=None, frame_views_hz=None), 1.0
+    )
     summary = info(raw)
     encodings = {c.topic: c.message_encoding for c in summary.channels}
     counts = {c.topic: c.messages for c in summary.channels}

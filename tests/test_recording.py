@@ -72,7 +72,8 @@ def write_graph(tmp: Path, robot: str, bus: BusConfig, **logger: Any) -> Path:
     data = load_graph(DEFAULT_GRAPH).model_dump(mode="json")
     data["robot"] = robot
     data["bus"] = {"connect": bus.connect, "connect_timeout_s": 10.0}
-    data["logger"] |= {"out_dir": str(tmp / "rec"), "views": False, **logger}
+    # Every frame recorded (frames_hz unset): the checks count each message sent.
+    data["logger"] |= {"out_dir": str(tmp / "rec"), "views": False, "frames_hz": None, **logger}
     path = tmp / "graph.json"
     path.write_text(json.dumps(data))
     load_graph(path)  # valid before a process is started on it
