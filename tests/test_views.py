@@ -57,6 +57,8 @@ from shared.foxglove_views import (
     json_view_schema,
     quaternion,
 )
+from shared.frame_codec import FRAME_ENCODING
+from shared.frame_codec import unpack as unpack_frame
 from shared.kinematics import Gen3Kinematics
 from shared.messages import (
     MESSAGE_TYPES,
@@ -366,11 +368,13 @@ def check_raw_channels(
     assert raw, "no raw channel"
     for topic, channel in raw.items():
         model = graph.stream_types[topic.split("/", 2)[2]]
-        assert channel.message_encoding == "msgpack"
+        # Frames packed without loss (services/frame_recording.py), the rest as they travelled.
+        packed = channel.message_encoding == FRAME_ENCODING
+        assert channel.message_encoding == (FRAME_ENCODING if model is TactileFrame else "msgpack")
         assert (channel.schema_name, channel.schema_encoding) == (model.__name__, "jsonschema")
         assert json.loads(channel.schema_data) == model.model_json_schema()
         for record in by_topic[topic]:
-            message = decode(model, record.data)
+            message = decode(model, unpack_frame(record.data) if packed else record.data)
             assert record.publish_time == message.header.stamp_ns
             assert record.sequence == message.header.seq
 
@@ -465,15 +469,18 @@ def check_tf_and_scene(
 
 
 def check_images(channels: dict[str, Channel], by_topic: dict[str, list[Record]]) -> None:
-    """Each frame as two RawImages: its RGB bytes (rgb8) and its depths (32FC1), as they were."""
+    """Frames as two RawImages: their RGB bytes (rgb8) and their depths (32FC1), as they were; at
+    most one in frame_views_hz's period, so the views are of some of the recorded frames."""
+    packed = channels["vbt/sim/sensor/frame"].message_encoding == FRAME_ENCODING
     frames = {
-        (r.sequence, r.log_time): decode(TactileFrame, r.data) for r in by_topic["vbt/sim/sensor/frame"]
+        (r.sequence, r.log_time): decode(TactileFrame, unpack_frame(r.data) if packed else r.data)
+        for r in by_topic["vbt/sim/sensor/frame"]
     }
     assert frames
     for topic, encoding in (("/sensor/frame/rgb", "rgb8"), ("/sensor/frame/depth", "32FC1")):
         descriptors = check_protobuf_channel(channels[topic], "foxglove.RawImage")
         records = by_topic[topic]
-        assert {(r.sequence, r.log_time) for r in records} == set(frames)
+        assert records and {(r.sequence, r.log_time) for r in records} <= set(frames)
         for record in records:
             frame = frames[(record.sequence, record.log_time)]
             h, w = frame.rgb.shape[:2]
@@ -702,7 +709,9 @@ def test_sensor_noise_is_stored_what_compresses_is_compressed_and_files_read_bac
     for size in (0, 1, LZ4_STORED_BLOCK, LZ4_STORED_BLOCK + 3, 2 * LZ4_STORED_BLOCK + 1):
         data = rng.integers(0, 256, size, dtype=np.uint8).tobytes()
         assert lz4.frame.decompress(stored_lz4(data)) == data
-    node = LoggerNode(LoggerConfig(out_dir=str(tmp_path)), "r", {"sensor/frame": TactileFrame}, {})
+    # Frames as they travelled, each with its views: noise on noise, what adaptive_lz4 is for.
+    config = LoggerConfig(out_dir=str(tmp_path), frames="raw", frames_hz=None, frame_views_hz=None)
+    node = LoggerNode(config, "r", {"sensor/frame": TactileFrame}, {})
     node.start(NS)
     frame = TactileFrame(
         header=Header(stamp_ns=NS),

@@ -104,7 +104,7 @@ print(f"compose_smoke: recording {size / 1e6:.1f} MB over {span_s:.1f} s of run:
 if rate > max_mb_per_s:
     problems.append(f"the recording is {rate:.2f} MB per second of run, above {max_mb_per_s}")
 summary = json.load(open("runs/compose-smoke-report/summary.json"))
-end_reasons = [r["end_reason"] for r in summary["runs"]]
+end_reasons = [t["end_reason"] for t in summary["trials"]]
 print(f"compose_smoke: the report says {end_reasons}; the referee exited {verdict}")
 if len(end_reasons) != 1 or (end_reasons[0] == "completed") != (verdict == 0):
     problems.append(f"the verdict {verdict} does not match the report's {end_reasons}")
