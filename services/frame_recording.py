@@ -51,15 +51,17 @@ class FramePolicy:
         """The message encoding of a stream's channel."""
         return FRAME_ENCODING if self.is_frame(model) and self.frames == "png" else default
 
+    def kept(self, model: type[Message] | None, log_time_ns: int) -> bool:
+        """Whether ``store`` will record this message (it changes nothing)."""
+        if not self.is_frame(model) or self._period_ns is None or self._last_ns is None:
+            return True
+        return log_time_ns - self._last_ns >= self._period_ns
+
     def store(self, model: type[Message] | None, payload: bytes, log_time_ns: int) -> bytes | None:
         """What to write for this message (None: not recorded, counted in ``skipped``)."""
         if not self.is_frame(model):
             return payload
-        if (
-            self._period_ns is not None
-            and self._last_ns is not None
-            and log_time_ns - self._last_ns < self._period_ns
-        ):
+        if not self.kept(model, log_time_ns):
             self.skipped += 1
             return None
         self._last_ns = log_time_ns

@@ -393,7 +393,11 @@ class LoggerNode(Node):
             publish_time_ns = log_time_ns
         model = self._model(stream)
         # A frame's views are made only where they go: live, or into the file when due.
-        file_views = self.config.views and self._frames.views_due(model, log_time_ns)
+        file_views = (
+            self.config.views
+            and self._frames.kept(model, log_time_ns)  # a frame not recorded has no view in the file
+            and self._frames.views_due(model, log_time_ns)
+        )
         made = file_views or self._live is not None or not self._frames.is_frame(model)
         views = self._make_views(stream, payload, publish_time_ns, seq) if made else []
         if self._live is not None:

@@ -76,6 +76,11 @@ def test_by_default_every_second_frame_is_kept_and_a_view_every_5_s(tmp_path: Pa
     assert kept == frames[::2]  # 15 Hz sent, 7.5 Hz kept, each byte for byte
     counts = {c.topic: c.messages for c in info(path).channels}
     assert 1 <= counts["/sensor/frame/rgb"] <= 2
+    # A view is of a recorded frame: its number is one of theirs.
+    numbers: dict[str, set[int]] = {}
+    for m in RecordingReader(path).messages():
+        numbers.setdefault(m.topic, set()).add(m.sequence)
+    assert numbers["/sensor/frame/rgb"] <= numbers["vbt/sim/sensor/frame"]
 
 
 def test_raw_frames_a_lower_rate_and_no_views_are_options(tmp_path: Path) -> None:
