@@ -27,11 +27,12 @@ x-vbt: &vbt
   init: true  # a real PID 1, so that `docker compose stop` reaches vbt with SIGTERM at once
 
 # Healthy while the heartbeat file the service rewrites each second is fresh and says ready or
-# degraded (deploy/healthcheck.sh: the shell, date and stat; no Python, no bus session).
+# degraded (deploy/healthcheck.sh: the shell, date and stat; no Python, no bus session). The
+# script takes milliseconds; the timeout is for docker's own exec, which a loaded machine slows.
 x-health: &health
   test: ["CMD", "vbt-healthcheck", "5"]
   interval: 5s
-  timeout: 2s
+  timeout: 10s
   retries: 3
   start_period: 60s  # importing torch and CasADi and joining the bus take a while
 
