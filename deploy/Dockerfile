@@ -55,9 +55,8 @@ ENV VBT_MPC_CACHE_DIR=/opt/vbt/cache
 RUN python -m services.tools.codegen_cache --config config/compose.toml
 
 FROM ${BASE}
-ARG VBT_GIT_COMMIT=unknown
 ENV PYTHONUNBUFFERED=1 PATH=/opt/venv/bin:$PATH VBT_MPC_CACHE_DIR=/opt/vbt/cache \
-    VBT_GIT_COMMIT=${VBT_GIT_COMMIT} VBT_HEARTBEAT_FILE=/tmp/vbt-heartbeat
+    VBT_HEARTBEAT_FILE=/tmp/vbt-heartbeat
 WORKDIR /opt/vbt
 COPY --from=deps /opt/venv /opt/venv
 # The code as the build stage installed it (pure Python: no compiler needed); config/ stays here
@@ -70,5 +69,8 @@ COPY config ./config
 RUN pip install --no-deps . && rm -rf build ./*.egg-info ./shared ./services
 COPY --from=build /opt/vbt/cache /opt/vbt/cache
 COPY deploy/healthcheck.sh /usr/local/bin/vbt-healthcheck
+# Last: a new commit changes this layer alone.
+ARG VBT_GIT_COMMIT=unknown
+ENV VBT_GIT_COMMIT=${VBT_GIT_COMMIT}
 ENTRYPOINT ["vbt"]
 CMD ["--help"]
