@@ -29,6 +29,8 @@ from services.cli import main
 from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, GraphConfig, build_node, load_graph
 from services.tools.replay import restamp
 from services.tools.run import SimTrial
+from shared.frame_codec import FRAME_ENCODING
+from shared.frame_codec import unpack as unpack_frame
 from shared.messages import MESSAGE_TYPES, ContourMeasurement, FeatureEstimate, decode
 from shared.pipeline.config import BusConfig
 from shared.tactile_model import TactileModel
@@ -49,6 +51,10 @@ def record(graph_path: Path, out: Path, until_s: float) -> Path:
     graph = load_graph(graph_path)
     nodes = graph.nodes if "logger" in graph.nodes else [*graph.nodes, "logger"]
     graph = graph.with_changes(scenario="straight-edge", out_dir=str(out), nodes=nodes)
+    # Every frame recorded (the default keeps every second one): a rerun compares each measurement.
+    data = graph.model_dump(mode="json")
+    data["logger"]["frames_hz"] = None
+    graph = GraphConfig.model_validate(data)
     trial = SimTrial(graph)
     try:
         trial.run(until_s=until_s)
@@ -76,10 +82,15 @@ class Sent:
 
 def recorded(path: Path) -> list[Sent]:
     """The recording's bus traffic in log-time order (the mcap package itself: the ground truth),
-    its raw channels; the Foxglove views ("/...") are no bus traffic, and the replay leaves them."""
+    its raw channels; the Foxglove views ("/...") are no bus traffic, and the replay leaves them.
+    A packed frame (shared/frame_codec.py) is unpacked: what travelled is what the replay sends."""
     with path.open("rb") as f:
         return [
-            Sent(channel.topic.split("/", 2)[2], message.log_time, message.data)
+            Sent(
+                channel.topic.split("/", 2)[2],
+                message.log_time,
+                unpack_frame(message.data) if channel.message_encoding == FRAME_ENCODING else message.data,
+            )
             for _, channel, message in make_reader(f).iter_messages(log_time_order=True)
             if channel.topic.startswith("vbt/")
         ]

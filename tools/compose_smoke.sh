@@ -45,6 +45,7 @@ if [ -n "${TORCH_FIND_LINKS:-}" ]; then
 fi
 
 mkdir -p runs "$out"
+rm -rf runs/compose-smoke-health-*.json runs/compose-smoke-info.json runs/compose-smoke-report  # an earlier run's
 before=$(ls "$out"/*.mcap 2>/dev/null | sort)
 echo "compose_smoke: building (BASE=$BASE${TORCH_WHEELS:+, torch from $TORCH_WHEELS}, commit $VBT_GIT_COMMIT)"
 # One build: every service runs the same image (vbt-mpc:latest), so the router's build is theirs.
@@ -91,7 +92,7 @@ problems = []
 info = json.load(open("runs/compose-smoke-info.json"))
 if not info["ending"]["clean"]:
     problems.append(f"the recording did not end cleanly: {info['ending']['detail']}")
-meta = {k: v for record in info["metadata"].values() for k, v in record.items()}
+meta = {name: record.get("value") for name, record in info["metadata"].items()}  # {"value": text} each
 if meta.get("git_commit") != commit:
     problems.append(f"the recording's git_commit is {meta.get('git_commit')!r}, not {commit!r}")
 topics = {c["topic"]: c["messages"] for c in info["channels"]}
