@@ -123,7 +123,7 @@ def simulated_recording(graph: GraphConfig, until_s: float) -> dict[str, list[tu
     (seq, delivery time) of each message, as the executor's tap saw it."""
     trial = SimTrial(graph)
     delivered: dict[str, list[tuple[int, int]]] = defaultdict(list)
-    until_ns = round(until_s * 1e9)
+    until_ns = trial.executor.epoch_ns + round(until_s * 1e9)  # a recorded run starts at its wall clock
 
     def tap(stream: str, message: Message, t_ns: int) -> None:
         if t_ns <= until_ns:
