@@ -126,6 +126,7 @@ def image(tmp_path_factory: pytest.TempPathFactory, scenario: Path) -> tuple[Pat
     data = graph.model_dump(mode="json")
     data["segmenter"]["method"] = "ealf"
     data["logger"]["max_file_s"] = 1.0
+    data["logger"]["frames_hz"] = None  # every frame: the test counts them against the published
     return out, record(GraphConfig.model_validate(data), until_s=2.5)
 
 
