@@ -32,6 +32,14 @@ the motion (straight-edge at 1 cm/s: about 15 s; ``--duration S`` stops it with 
 of motion) and the stop (a few seconds). Ctrl-C forwards SIGINT to `vbt up`, waits for it to stop
 its services and reports what was measured. The run's folder (``--out``) holds the graph, `vbt
 up`'s log (up.log), summary.json and the logger's MCAP recording. Ends with one line of JSON.
+
+Load: ``--load N`` starts N busy processes of its own (each a Python loop that never sleeps, at
+the services' normal priority) beside the pipeline for the whole run, and stops them at the end:
+the pipeline then competes for the cores as it would on a busier machine. The figures add
+``load`` (N, the load average before and after, the CPU model and cores), the hogs' CPU share
+(``cpu_share.load``), the safety stops, the run's RMSE, and what the services did about it: the
+controller's corner holds and speed factor, the logger's shed view frames (their health at the
+end of the motion). ``--port`` puts the run on a port of one's choosing (default: a free one).
 """
 
 from __future__ import annotations
@@ -240,6 +248,67 @@ def refresh_pids(session: Any, robot: str, meter: CpuMeter) -> None:
             meter.add(key[4:], value)
 
 
+# --- the load beside it and the machine ------------------------------------------------------------
+
+
+# One busy core's worth of a process that never sleeps, and ends when its parent does (this
+# benchmark killed outright leaves no hog behind).
+HOG = "import os\nparent = os.getppid()\nwhile os.getppid() == parent:\n    for _ in range(1_000_000): pass\n"
+
+
+def start_load(n: int) -> list[subprocess.Popen[bytes]]:
+    """N busy processes, each in its own process group (stopped by ``stop_load``)."""
+    return [
+        subprocess.Popen([sys.executable, "-c", HOG], stdin=subprocess.DEVNULL, start_new_session=True)
+        for _ in range(n)
+    ]
+
+
+def stop_load(hogs: list[subprocess.Popen[bytes]]) -> None:
+    for hog in hogs:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(hog.pid, signal.SIGKILL)
+    for hog in hogs:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            hog.wait(timeout=5.0)
+
+
+def machine() -> dict[str, Any]:
+    """The CPU model, its cores (those this process may use) and the load average now."""
+    model = "unknown"
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return {
+        "cpu": model,
+        "cores": len(os.sched_getaffinity(0)),
+        "loadavg": [round(v, 2) for v in os.getloadavg()],
+    }
+
+
+# The services' health details that say how they coped (the latest answer during the motion).
+COPING = {
+    "controller": ("corner_holds", "corner_held_steps", "speed_factor", "latency_s", "priority.nice"),
+    "logger": ("view_frames_shed", "shed_episodes", "record_lag_max_s", "messages", "priority.nice"),
+    "segmenter": ("priority.nice",),
+    "sensor": ("priority.nice",),
+    "estimator": ("priority.nice",),
+    "bridge": ("priority.nice",),
+}
+
+
+def refresh_coping(session: Any, robot: str, into: dict[str, dict[str, Any]]) -> None:
+    for service, keys in COPING.items():
+        try:
+            health = query_health(session, robot, service, 1.0)
+        except (BusError, MessageError):
+            continue
+        if health is not None:
+            into[service] = {k: health.details.get(k) for k in keys if k in health.details}
+
+
 # --- running vbt up --------------------------------------------------------------------------------
 
 
@@ -267,9 +336,10 @@ class Run:
     stopped_by: str | None = None  # "duration" or the signal's name
     exit_code: int | None = None
     summary: dict[str, Any] | None = None
+    coping: dict[str, dict[str, Any]] = field(default_factory=dict)  # COPING's details, per service
 
 
-def run_pipeline(graph: GraphConfig, out: Path, duration_s: float | None) -> Run:
+def run_pipeline(graph: GraphConfig, out: Path, duration_s: float | None, hogs: Iterable[int] = ()) -> Run:
     out.mkdir(parents=True, exist_ok=True)
     config = out / "bench-graph.json"
     config.write_text(graph.to_json())
@@ -303,6 +373,8 @@ def run_pipeline(graph: GraphConfig, out: Path, duration_s: float | None) -> Run
     pump.start()
     cpu.add("supervisor", proc.pid)
     cpu.add("benchmark", os.getpid())
+    for pid in hogs:
+        cpu.add("load", pid)
     _say(f"vbt up (pid {proc.pid}) on {graph.bus.connect[0]}, robot {graph.robot!r}; log {out / 'up.log'}")
     forwarded_at: float | None = None
     escalated = 0
@@ -341,6 +413,7 @@ def run_pipeline(graph: GraphConfig, out: Path, duration_s: float | None) -> Run
                             _say(f"the run started {startup / 1e9:.1f} s after the launch")
                         if now - last_pids >= PID_PERIOD_S:
                             refresh_pids(session, graph.robot, cpu)  # a restarted service's new pid
+                            refresh_coping(session, graph.robot, run.coping)
                             last_pids = now
                         if now - last_cpu >= CPU_PERIOD_S:
                             cpu.sample()
@@ -348,6 +421,7 @@ def run_pipeline(graph: GraphConfig, out: Path, duration_s: float | None) -> Run
                         if recorder.reported.is_set():
                             cpu.sample()
                             run.end_ns = time.time_ns()
+                            refresh_coping(session, graph.robot, run.coping)
                         elif duration_s is not None and recorder.run_start_ns is not None:
                             if time.time_ns() - recorder.run_start_ns >= duration_s * 1e9:
                                 stop("duration")
@@ -557,8 +631,11 @@ def figures_of(run: Run, graph: GraphConfig, args: argparse.Namespace) -> dict[s
             else round((run.recorder.run_start_ns - run.launch_ns) / 1e9, 1),
             "restarts": {s: v.get("restarts") for s, v in services.items() if v.get("restarts")},
             "safety_stops": summary.get("safety_stops", []),
+            "stops": len(summary.get("safety_stops", [])),
+            "rmse": trial.get("rmse"),
             "out": str(Path(args.out).expanduser().resolve()),
         },
+        "coping": run.coping,
     }
 
 
@@ -586,6 +663,15 @@ def print_figures(f: dict[str, Any]) -> None:
     rates = ", ".join(f"{k} {v}" for k, v in f["rates_hz"].items())
     print(f"rates [Hz]: {rates}")
     print(f"CPU [share of one core]: {', '.join(f'{k} {v}' for k, v in f['cpu_share'].items())}")
+    print(f"safety stops: {run['stops']}; rmse {run['rmse']}; completion {run['completion']}")
+    for service, details in f["coping"].items():
+        print(f"  {service:<11} {', '.join(f'{k} {v}' for k, v in details.items())}")
+    load = f.get("load")
+    if load is not None:
+        print(
+            f"load: {load['hogs']} busy processes; load average {load['loadavg_before']} before, "
+            f"{load['loadavg_after']} after; {load['cpu']}, {load['cores']} cores"
+        )
     met = f["target_met"]
     missed = [s for s, ok in met["rates"].items() if not ok]
     print(
@@ -595,7 +681,7 @@ def print_figures(f: dict[str, Any]) -> None:
     )
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -608,20 +694,45 @@ def main() -> int:
         "--config", default=None, help=f"the base graph (default config/{DEFAULT_GRAPH.name})"
     )
     parser.add_argument("--out", default="runs/pipeline-latency", help="the run's folder")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--load", type=int, default=0, metavar="N", help="busy processes of its own beside the pipeline"
+    )
+    parser.add_argument("--port", type=int, default=None, help="the router's TCP port (default: a free one)")
+    args = parser.parse_args(argv)
     if not args.vmax > 0 or (args.duration is not None and not args.duration > 0):
         parser.error("--vmax and --duration must be positive")
+    if not 0 <= args.load <= 64:
+        parser.error(f"--load is 0 to 64 busy processes, got {args.load}")
+    if args.port is not None and not 1 <= args.port <= 65535:
+        parser.error(f"--port is 1 to 65535, got {args.port}")
     out = Path(args.out).expanduser().resolve()
     try:
+        port = free_port() if args.port is None else args.port
         graph = bench_graph(
-            load_graph(args.config), args.scenario, args.vmax, out, free_port(), f"latency-{os.getpid()}"
+            load_graph(args.config), args.scenario, args.vmax, out, port, f"latency-{os.getpid()}"
         )
     except ValueError as error:
         parser.error(str(error))
     if os.nice(0) > 0:
         _say(f"this process is niced ({os.nice(0)}): its arrival times are late by its scheduling")
-    run = run_pipeline(graph, out, args.duration)
+    before = machine()
+    hogs = start_load(args.load)
+    try:
+        if hogs:
+            _say(
+                f"{len(hogs)} busy processes beside the pipeline (pids {', '.join(str(h.pid) for h in hogs)})"
+            )
+        run = run_pipeline(graph, out, args.duration, [h.pid for h in hogs])
+    finally:
+        stop_load(hogs)
     figures = figures_of(run, graph, args)
+    figures["load"] = {
+        "hogs": args.load,
+        "loadavg_before": before["loadavg"],
+        "loadavg_after": machine()["loadavg"],
+        "cpu": before["cpu"],
+        "cores": before["cores"],
+    }
     print_figures(figures)
     print(json.dumps(figures))
     if not figures["samples"]["capture_to_twist"]:

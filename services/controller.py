@@ -3,8 +3,8 @@
 On each estimate it asks the safety monitor whether the arm may move (shared/safety.py: contact,
 band, fresh measurements, a valid state); if so it runs the controller (VBT-MPC, IBVS or the
 decoupled law, by name; with the estimate's curvature, the newest measured corner and the
-latency governor's cap on the forward speed: shared/controllers/governor.py) and publishes its
-twist, else a zero twist. Each control step also
+latency governor's cap on the forward speed and, at a corner, its hold on stale measurements:
+shared/controllers/governor.py) and publishes its twist, else a zero twist. Each control step also
 publishes the safety state. Its timer (``rate_hz``) catches a silent estimator: no estimate for
 three control periods stops the arm within one more. A stop is left automatically in simulation
 (``resume = "auto"``) or only on request (``vbt resume``), and only with a measurement in contact
@@ -66,6 +66,11 @@ class LatencyGovernorSection(Strict):
     # full_speed_latency_s / latency (shared/controllers/governor.py).
     full_speed_latency_s: float = Field(0.1, gt=0.0)
     window_s: float = Field(1.0, gt=0.0)  # the largest latency of this long counts
+    # The newest measurement's age (now minus its capture) past which the speed is capped too,
+    # at vmax times full_speed_age_s / age; and past which, at a corner, the sensor holds in
+    # place until a frame captured after the hold began arrives.
+    full_speed_age_s: float = Field(0.2, gt=0.0)
+    corner_hold_age_s: float = Field(0.25, gt=0.0)
 
 
 class ControllerNodeConfig(NodeConfig):
@@ -106,13 +111,21 @@ class ControllerNode(Node):
             )
         )
         g = config.latency_governor
-        full_speed = g.full_speed_latency_s if g.enabled else None
-        self.governor = LatencyGovernor(LatencyGovernorConfig(full_speed, g.window_s))
+        on = g.enabled
+        self.governor = LatencyGovernor(
+            LatencyGovernorConfig(
+                g.full_speed_latency_s if on else None,
+                g.window_s,
+                g.full_speed_age_s if on else None,
+                g.corner_hold_age_s if on else None,
+            )
+        )
         self.view: EstimateView | None = None
         self.estimate: FeatureEstimate | None = None
         self.last_measurement_ns: int | None = None  # newest capture applied in a twist
         self.latency_s: float | None = None  # the governor's, at the last step [s]
         self.speed_factor = 1.0  # its cap on the forward speed, a share of vmax
+        self.held_steps = 0  # control steps held in place at a corner on stale measurements
         self.steps = 0
         self.stops = 0
         self.solver_failures = 0
@@ -173,9 +186,12 @@ class ControllerNode(Node):
         self.governor.observe(t, None if applied_ns is None else self.seconds(applied_ns))
         self.latency_s, self.speed_factor = self.governor.latency(t), self.governor.factor(t)
         speed_limit = self.speed_factor * self.controller.config.vmax
+        # At a corner the previous step tracked (this step's tracking needs the twist decided).
+        hold = self.governor.hold(t, self.controller.corner_in_view)
         out = self.controller.step(
-            t, self.view.x, curvature=estimate.curvature, corner=corner, speed_limit=speed_limit
+            t, self.view.x, curvature=estimate.curvature, corner=corner, speed_limit=speed_limit, hold=hold
         )
+        self.held_steps += hold and self.controller.corner_in_view
         self.steps += 1
         if out.status is not ControlStatus.OK:
             self.solver_failures += 1
@@ -231,6 +247,9 @@ class ControllerNode(Node):
             "vmax_mps": self.controller.config.vmax,
             "latency_s": None if self.latency_s is None else round(self.latency_s, 4),
             "speed_factor": round(self.speed_factor, 3),
+            "corner_holds": self.governor.holds,
+            "corner_held_steps": self.held_steps,
+            "corner_holding": self.governor.holding,
         }
 
 

@@ -26,7 +26,10 @@ states, health, the referee's status and report), the tactile frames as ``foxglo
 ``foxglove.Log`` (``/log``, from ``vbt/<robot>/<service>/log``). Their ``log_time`` and
 ``publish_time`` are their raw message's. A view that cannot be made (a payload that is not a valid
 message) is counted, and its raw message recorded all the same. ``views = false``: raw channels
-only, a leaner file.
+only, a leaner file. Under load the frames' views go first (``shed_views_after_s``: a frame that
+waited longer than that to be recorded gets none, in the file and live, until the wait is back
+under ``resume_views_below_s``; shared/pipeline/shedding.py); a raw message is always recorded,
+and the health says how many frames were shed (``view_frames_shed``).
 
 Live view (``foxglove_port``, None by default): the same view channels and schemas served over
 Foxglove's WebSocket protocol (foxglove-sdk's server, on ``foxglove_host``; port 0 takes a free
@@ -49,7 +52,8 @@ import ctypes
 import json
 import subprocess
 import sys
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO, ClassVar
@@ -57,13 +61,14 @@ from typing import TYPE_CHECKING, Any, BinaryIO, ClassVar
 import foxglove
 import lz4.frame
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from shared.foxglove_views import ViewChannel, ViewMessage, Views
 from shared.mcap_writer import LeanMcapWriter
-from shared.messages import LogLine, Message, MessageError, ServiceState
+from shared.messages import LogLine, Message, MessageError, ServiceState, TactileFrame
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import NS, Emits, Node
+from shared.pipeline.shedding import SheddingConfig, ViewShedder
 
 if TYPE_CHECKING:
     from services.graph import GraphConfig
@@ -101,6 +106,15 @@ class LoggerConfig(NodeConfig):
     views: bool = True  # Foxglove's view channels beside the raw ones (false: raw only)
     foxglove_port: int | None = Field(None, ge=0, le=65535)  # serve the views live (0: a free port)
     foxglove_host: str = "127.0.0.1"  # "0.0.0.0" for a Foxglove app on another machine
+    # Load shedding (shared/pipeline/shedding.py): a frame that waited longer than this to be
+    # recorded gets no views (its raw message is recorded) until the wait is under resume_views_below_s.
+    shed_views_after_s: float | None = Field(0.3, gt=0.0)  # None: never shed
+    resume_views_below_s: float = Field(0.15, ge=0.0)
+
+    @model_validator(mode="after")
+    def _shedding(self) -> LoggerConfig:
+        SheddingConfig(self.shed_views_after_s, self.resume_views_below_s)  # its checks, at load time
+        return self
 
 
 @dataclass
@@ -188,6 +202,11 @@ class LoggerNode(Node):
         self.live_error: str | None = None  # the live view could not start
         self.live_failures = 0  # messages the live view could not send
         self._retry_ns = 0
+        self._shedder = ViewShedder(SheddingConfig(config.shed_views_after_s, config.resume_views_below_s))
+        # The clock of the arrival times (the Zenoh executor's wall clock, set by main): with it a
+        # frame's wait to be recorded is known and the views shed under load; without it (on
+        # simulated time, where nothing falls behind) never.
+        self.clock: Callable[[], int] | None = None
 
     @property
     def live_port(self) -> int | None:
@@ -358,6 +377,13 @@ class LoggerNode(Node):
                 self.report_error(f"no view of {stream}: {error}")
         return []
 
+    def _shed(self, log_time_ns: int) -> bool:
+        """Whether this frame's views are dropped: the recorder has fallen behind (see shedding.py)."""
+        clock = self.clock
+        if clock is None or not (self.config.views or self._live is not None):
+            return False
+        return self._shedder.shed((clock() - log_time_ns) / 1e9)
+
     def _send_live(self, views: list[ViewMessage], log_time_ns: int) -> None:
         assert self._live is not None
         try:
@@ -378,7 +404,8 @@ class LoggerNode(Node):
         log_time_ns = min(max(log_time_ns, 0), MAX_U64)
         if not 0 <= publish_time_ns <= MAX_U64:
             publish_time_ns = log_time_ns
-        views = self._make_views(stream, payload, publish_time_ns, seq)
+        shed = self._model(stream) is TactileFrame and self._shed(log_time_ns)
+        views = [] if shed else self._make_views(stream, payload, publish_time_ns, seq)
         if self._live is not None:
             self._send_live(views, log_time_ns)  # before the file: a full disk does not stop it
         if self._writer is None:
@@ -466,6 +493,10 @@ class LoggerNode(Node):
             "live_port": self.live_port,
             "live_sent": 0 if self._live is None else self._live.sent,
             "live_failures": self.live_failures,
+            "view_frames_shed": self._shedder.frames_shed,
+            "views_shedding": self._shedder.shedding,
+            "shed_episodes": self._shedder.episodes,
+            "record_lag_max_s": round(self._shedder.max_lag_s, 4),
         }
 
 
@@ -565,4 +596,6 @@ def main(graph: GraphConfig) -> None:
     from shared.pipeline.zenoh_executor import run_node
 
     keep_large_buffers()
-    run_node(build(graph), graph.robot, graph.bus, graph.nodes)
+    node = build(graph)
+    node.clock = time.time_ns  # the executor's arrival times are the wall clock's
+    run_node(node, graph.robot, graph.bus, graph.nodes)

@@ -15,9 +15,11 @@ import importlib
 import os
 import signal
 import sys
+from collections.abc import Callable
 
 from services.graph import SERVICES, load_graph
 from shared.bus import BusError
+from shared.pipeline.priority import apply_priority
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
@@ -33,6 +35,10 @@ def exit_with_parent(parent_pid: int) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def _say(name: str) -> Callable[[str], None]:
+    return lambda text: print(f"vbt service {name}: {text}", file=sys.stderr, flush=True)
+
+
 def cmd_service(args: argparse.Namespace) -> int:
     if args.parent_pid is not None:
         exit_with_parent(args.parent_pid)
@@ -41,9 +47,9 @@ def cmd_service(args: argparse.Namespace) -> int:
         if args.name not in graph.nodes:
             raise ValueError(f"{args.name!r} is not a service of this graph: {', '.join(graph.nodes)}")
         module = importlib.import_module(f"services.{args.name}")
-        nice = getattr(graph, args.name).nice
-        if nice:
-            os.nice(nice)  # this process yields the CPU to the control path's
+        section = getattr(graph, args.name)
+        # Before the bus and the node's threads: every thread of the process inherits it.
+        apply_priority(section.sched, section.rt_priority, section.nice, log=_say(args.name))
         module.main(graph)
     except ValueError as error:
         print(f"vbt service {args.name}: {error}", file=sys.stderr)

@@ -4,8 +4,9 @@ Both join the bus as a client of the graph's router (``config/sim.toml`` by defa
 for another graph, e.g. the ``DIR/graph.json`` that `vbt up` writes).
 
 - ``vbt status [--json] [--require NAME ...]``: each service's liveliness and health (its state,
-  rates, counts of rejected inputs, latest errors), and, when `vbt up` runs it, its pid and
-  restarts. With ``--json``: ``{"services": {NAME: {"alive", "pid", "restarts", "health"}}}``.
+  rates, counts of rejected inputs, latest errors, the CPU priority it runs at: "nice 5", "fifo
+  20"), and, when `vbt up` runs it, its pid and restarts. With ``--json``:
+  ``{"services": {NAME: {"alive", "pid", "restarts", "health"}}}``.
   Exit 1 if a ``--require``d service is not alive (docker compose's health checks), or when the
   bus cannot be reached.
 - ``vbt resume``: asks the controller to resume after a safety stop (a real-robot graph resumes
@@ -23,6 +24,7 @@ from typing import Any
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
 from shared.bus import BusError, alive_services, open_session, query_all_health, request
 from shared.messages import Health
+from shared.pipeline.priority import describe
 
 TOOL_TIMEOUT_S = 2.0
 SUPERVISOR = "supervisor"
@@ -94,7 +96,8 @@ def collect_status(graph: GraphConfig, timeout_s: float = 1.0) -> dict[str, Any]
 def _table(status: dict[str, Any]) -> str:
     rows = [f"robot {status['robot']}" + (" (under vbt up)" if status["supervised"] else "")]
     rows.append(
-        f"{'service':<11} {'alive':<6} {'state':<9} {'pid':>7} {'restarts':>8}  rates [Hz], rejected, errors"
+        f"{'service':<11} {'alive':<6} {'state':<9} {'pid':>7} {'restarts':>8} {'priority':<9} "
+        "rates [Hz], rejected, errors"
     )
     for name, s in status["services"].items():
         h = s["health"] or {}
@@ -105,7 +108,8 @@ def _table(status: dict[str, Any]) -> str:
         rows.append(
             f"{name:<11} {'yes' if s['alive'] else 'NO':<6} {h.get('state', '-'):<9} "
             f"{s['pid'] if s['pid'] is not None else '-':>7} "
-            f"{s['restarts'] if s['restarts'] is not None else '-':>8}  {tail}"
+            f"{s['restarts'] if s['restarts'] is not None else '-':>8} "
+            f"{describe(h.get('details', {})) if h else '-':<9} {tail}"
         )
     return "\n".join(rows)
 

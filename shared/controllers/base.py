@@ -286,6 +286,7 @@ class Controller(abc.ABC):
         cc = self.config.corners
         self._corners = CornerTracker(k.f, k.cx, k.cy, cc.max_age_s, cc.observation_gain, cc.min_turn_rad)
         self.turning = False  # turning in place at a corner's vertex
+        self.corner_in_view = False  # the last step tracked a corner (the latency governor asks)
 
     @property
     def last_twist(self) -> np.ndarray:
@@ -298,6 +299,7 @@ class Controller(abc.ABC):
         self._last_t = None
         self._corners.reset()
         self.turning = False
+        self.corner_in_view = False
 
     def note_applied(self, twist: np.ndarray) -> None:
         """The twist the arm actually got since the last step (the bridge's, after its own clamp
@@ -316,9 +318,11 @@ class Controller(abc.ABC):
         """Drop what the law carried between steps (after a turn in place it is stale), keeping
         the step timing, the previous twist and the tracked corner."""
         last_t, last_twist, turning, corners = self._last_t, self._last_twist, self.turning, self._corners
+        in_view = self.corner_in_view
         self._corners = CornerTracker(1.0, 0.0, 0.0, 1.0)  # reset() clears this one, not the real one
         self.reset()
         self._last_t, self._last_twist, self.turning, self._corners = last_t, last_twist, turning, corners
+        self.corner_in_view = in_view
 
     def step(
         self,
@@ -327,12 +331,15 @@ class Controller(abc.ABC):
         curvature: float | None = None,
         corner: CornerObservation | None = None,
         speed_limit: float | None = None,
+        hold: bool = False,
     ) -> ControlOutput:
         """One control step at time t [s] from the state estimate x = (s1, s2, xi) and, where the
         estimator has one, the contour's curvature under the sensor [1/m] (a controller that
         predicts uses it; None: it has none), the newest measured corner (None: none seen) and
         a cap on the desired forward speed from outside [m/s] (the latency governor's; None:
-        vmax's alone)."""
+        vmax's alone). ``hold``: the estimate is too stale to act on at a corner (the latency
+        governor's corner hold): while a corner is tracked the twist is zero, the sensor stays
+        where it is, in contact; away from corners it has no effect."""
         start = time.perf_counter()
         state = valid_state(x)
         try:
@@ -358,6 +365,12 @@ class Controller(abc.ABC):
         cc = self.config.corners
         if cc.enabled:
             tracked = self._corners.update(t, _usable_corner(corner), self._last_twist)
+            self.corner_in_view = tracked is not None
+            if hold and tracked is not None:
+                # The law's memory was built on moving: after a rest it is stale. The tracked
+                # corner and the turn, if one was under way, carry on from where they are.
+                self._forget_memory()
+                return self._finish(np.zeros(N_INPUTS), ControlStatus.OK, start, 0.0, None)
             sharp = (
                 tracked is not None
                 and abs(tracked.turn) >= cc.min_turn_rad

@@ -14,8 +14,23 @@ of prompt ones.
 
 At feature level on ``hexagon`` at 1 cm/s (5 trials), with the simulated latency raised to 150
 to 200 ms, β's RMSE is 0.048 to 0.050 rad without the governor and within the paper's 0.046
-with it (``benchmarks/latency_sweep.py``). It never stops the arm: a measurement older than the
-safety monitor's limit does that (shared/safety.py).
+with it (``benchmarks/latency_sweep.py``).
+
+Two more rules, on the newest measurement's age now (the step's time minus its capture), which
+keeps growing while no frame arrives (a late frame's latency is known only once it is in):
+
+- its age past ``full_speed_age_s`` (0.2 s: a prompt frame's latency plus a frame period stay
+  under it) caps the forward speed at ``vmax * full_speed_age_s / age`` too, so the sensor slows
+  while it waits for a late frame, before the safety monitor's limit (0.35 s) would stop it;
+- at a corner (one the controller tracks: the features describe the contour worst there, and a
+  corner passed on a stale estimate is where contact is lost) an age past ``corner_hold_age_s``
+  holds the sensor in place (``hold``: a zero twist, the pose and the contact kept) until a
+  measurement captured after the hold began is in the estimate: the sensor has not moved since,
+  so that frame shows the contour where the sensor is, however late it arrived. Then it goes on.
+
+It never stops the arm for safety: a measurement older than the safety monitor's limit does
+that (shared/safety.py), and the monitor's stop is what leaves the corner hold behind if no
+frame comes at all.
 """
 
 from __future__ import annotations
@@ -28,15 +43,20 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class LatencyGovernorConfig:
     """``full_speed_latency_s``: the latency up to which the forward speed is not capped [s];
-    None turns the governor off. ``window_s``: how long a latency counts [s]."""
+    None turns that cap off. ``window_s``: how long a latency counts [s]. ``full_speed_age_s``:
+    the newest measurement's age up to which the speed is not capped [s]; ``corner_hold_age_s``:
+    the age past which the sensor holds in place at a corner [s] (None: either rule off)."""
 
     full_speed_latency_s: float | None = 0.1
     window_s: float = 1.0
+    full_speed_age_s: float | None = 0.2
+    corner_hold_age_s: float | None = 0.25
 
     def __post_init__(self) -> None:
-        f = self.full_speed_latency_s
-        if f is not None and not (isinstance(f, int | float) and math.isfinite(f) and f > 0):
-            raise ValueError(f"full_speed_latency_s must be a positive time [s] or None (off), got {f!r}")
+        for name in ("full_speed_latency_s", "full_speed_age_s", "corner_hold_age_s"):
+            f = getattr(self, name)
+            if f is not None and not (isinstance(f, int | float) and math.isfinite(f) and f > 0):
+                raise ValueError(f"{name} must be a positive time [s] or None (off), got {f!r}")
         w = self.window_s
         if not (isinstance(w, int | float) and math.isfinite(w) and w > 0):
             raise ValueError(f"window_s must be a positive time [s], got {w!r}")
@@ -50,10 +70,13 @@ class LatencyGovernor:
         self.config = LatencyGovernorConfig() if config is None else config
         self._latest_capture_t: float | None = None
         self._recent: deque[tuple[float, float]] = deque()  # (step time, latency), oldest first
+        self._hold_since: float | None = None  # when the corner hold began [s]
+        self.holds = 0  # corner holds begun
 
     def reset(self) -> None:
         self._latest_capture_t = None
         self._recent.clear()
+        self._hold_since = None
 
     def observe(self, t: float, capture_t: float | None) -> None:
         """A control step at time t [s] with an estimate built on a measurement captured at
@@ -75,10 +98,43 @@ class LatencyGovernor:
             self._recent.popleft()
         return max((latency for _, latency in self._recent), default=None)
 
+    def age(self, t: float) -> float | None:
+        """The newest measurement's age at time t [s] (None: none yet)."""
+        capture = self._latest_capture_t
+        return None if capture is None or not math.isfinite(t) else max(0.0, t - capture)
+
     def factor(self, t: float) -> float:
         """The cap on the forward speed at time t, as a share of vmax (1: no cap)."""
+        factor = 1.0
         full = self.config.full_speed_latency_s
         latency = self.latency(t)
-        if full is None or latency is None or latency <= full:
-            return 1.0
-        return full / latency
+        if full is not None and latency is not None and latency > full:
+            factor = full / latency
+        full_age, age = self.config.full_speed_age_s, self.age(t)
+        if full_age is not None and age is not None and age > full_age:
+            factor = min(factor, full_age / age)
+        return factor
+
+    @property
+    def holding(self) -> bool:
+        """Whether the corner hold is on (as of the last ``hold`` call)."""
+        return self._hold_since is not None
+
+    def hold(self, t: float, at_corner: bool) -> bool:
+        """Whether the sensor must hold in place at time t [s] (see the module doc). ``at_corner``:
+        the controller tracks a corner. Call it once a control step, after ``observe``."""
+        limit = self.config.corner_hold_age_s
+        capture = self._latest_capture_t
+        if limit is None or not at_corner or capture is None:
+            self._hold_since = None
+            return False
+        if self._hold_since is not None:
+            if capture > self._hold_since:  # a frame of the sensor at rest: go on
+                self._hold_since = None
+            return self._hold_since is not None
+        age = self.age(t)
+        if age is not None and age > limit:
+            self._hold_since = t
+            self.holds += 1
+            return True
+        return False

@@ -15,6 +15,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from shared.pipeline.node import check_source
+from shared.pipeline.priority import SchedPolicy
 
 ROBOT_NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,62}")
 ENDPOINT = re.compile(r"(tcp|udp|tls|quic|unixsock-stream)/.+")
@@ -30,9 +31,14 @@ class NodeConfig(Strict):
     """What every node's section may hold besides its own parameters."""
 
     rate_hz: float | None = Field(None, gt=0.0, le=10_000.0)
-    # The process's niceness over Zenoh (0: normal; higher yields the CPU to the others: the
-    # logger and the referee should never delay the control path on a small machine).
-    nice: int = Field(0, ge=0, le=19)
+    # The process's CPU priority over Zenoh (shared/pipeline/priority.py): the control path
+    # (bridge, estimator, controller) at nice 0, perception at 5, the logger and the referee at
+    # 10 in the shipped graphs, so that on a small machine nothing delays the control path.
+    # Below 0, or sched "fifo"/"rr" (the real-time classes, at rt_priority), needs CAP_SYS_NICE
+    # or `ulimit -r`: refused, the service logs it and runs at nice instead.
+    nice: int = Field(0, ge=-20, le=19)
+    sched: SchedPolicy = "other"
+    rt_priority: int = Field(10, ge=1, le=99)
     # port -> "service/stream": rewires an input (the defaults are the node's own).
     inputs: dict[str, str] = Field(default_factory=dict)
 

@@ -90,6 +90,7 @@ from shared.bus import (
 from shared.messages import Header, Health, LogLevel, Message, MessageError, ServiceState, encode
 from shared.pipeline.config import BusConfig, check_robot_name
 from shared.pipeline.node import NS, Emit, Node
+from shared.pipeline.priority import current_priority
 
 RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldest go
 # A recorder's loop wakes for a batch of samples, not for each (a wake-up per sample was a third of
@@ -664,4 +665,5 @@ class _Executor:
             # A recorder that falls behind loses the oldest samples: its health must say so.
             details["executor.dropped.recording"] = self._recording.queue.dropped
             details["executor.received.recording"] = self._recording.queue.received
+        details.update(current_priority())  # what the process runs at (`vbt status` shows it)
         return details
