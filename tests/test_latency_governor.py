@@ -49,14 +49,15 @@ def test_a_late_measurement_caps_the_speed_for_a_window_then_it_recovers() -> No
 
 
 def test_a_measurement_counts_once_and_nonsense_is_ignored() -> None:
-    governor = LatencyGovernor()
+    # The latency alone (the age's cap, 0.2 s / 0.83 s at 1.8 s: tests/test_corner_hold.py).
+    governor = LatencyGovernor(LatencyGovernorConfig(full_speed_age_s=None))
     governor.observe(1.0, 0.97)
     governor.observe(1.5, 0.97)  # the same measurement, still the newest at a later step
     governor.observe(1.6, math.nan)
     governor.observe(1.7, None)
     governor.observe(1.8, 2.5)  # captured "after" the step: clocks apart, not a latency
     assert governor.latency(1.8) == pytest.approx(0.03) and governor.factor(1.8) == 1.0
-    off = LatencyGovernor(LatencyGovernorConfig(full_speed_latency_s=None))
+    off = LatencyGovernor(LatencyGovernorConfig(full_speed_latency_s=None, full_speed_age_s=None))
     off.observe(1.0, 0.2)
     assert off.factor(1.0) == 1.0
     governor.reset()
