@@ -12,12 +12,16 @@ import sys
 from pathlib import Path
 
 import pytest
+import zenoh
 from pydantic import ValidationError
 
 from services.graph import load_graph
 from services.tools.status import _table
+from shared.bus import query_health
 from shared.pipeline import priority
-from shared.pipeline.config import NodeConfig
+from shared.pipeline.config import BusConfig, NodeConfig
+from shared.pipeline.node import Node
+from tests.helpers import running
 
 ROOT = Path(__file__).resolve().parents[1]
 CONTROL_PATH = ("bridge", "estimator", "controller")
@@ -96,3 +100,21 @@ def test_status_shows_each_services_priority() -> None:
     assert "priority" in rows[1]
     assert "fifo 20" in rows[2] and "nice 10" in rows[3] and rows[4].split()[5] == "-"
     assert set(priority.current_priority()) >= {"priority.nice"}
+
+
+class Idle(Node):
+    service = "idle"
+
+    def __init__(self) -> None:
+        super().__init__(rate_hz=1.0)
+
+
+def test_a_services_health_answer_says_what_it_runs_at(
+    bus: BusConfig, tool: zenoh.Session, robot: str
+) -> None:
+    with running([Idle()], robot, bus, ["idle"], tool=tool):
+        answer = query_health(tool, robot, "idle", timeout_s=2.0)
+    assert answer is not None
+    # The executor runs the node in this thread (under running(), a thread of this process).
+    assert answer.details["priority.nice"] == os.getpriority(os.PRIO_PROCESS, 0)
+    assert priority.describe(answer.details) == f"nice {os.getpriority(os.PRIO_PROCESS, 0)}"
