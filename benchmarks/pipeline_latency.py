@@ -39,7 +39,8 @@ the pipeline then competes for the cores as it would on a busier machine. The fi
 ``load`` (N, the load average before and after, the CPU model and cores), the hogs' CPU share
 (``cpu_share.load``), the safety stops, the run's RMSE, and what the services did about it: the
 controller's corner holds and speed factor, the logger's shed view frames (their health at the
-end of the motion). ``--port`` puts the run on a port of one's choosing (default: a free one).
+end of the motion); ``machine`` is where it ran (``services/tools/provenance.py``). ``--port``
+puts the run on a port of one's choosing (default: a free one).
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ sys.path.insert(0, str(REPO))
 
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph  # noqa: E402
 from services.supervisor import MAIN_STREAM  # noqa: E402
+from services.tools.provenance import machine_info  # noqa: E402
 from shared.bus import (  # noqa: E402
     BusError,
     OpenCancelledError,
@@ -273,19 +275,8 @@ def stop_load(hogs: list[subprocess.Popen[bytes]]) -> None:
             hog.wait(timeout=5.0)
 
 
-def machine() -> dict[str, Any]:
-    """The CPU model, its cores (those this process may use) and the load average now."""
-    model = "unknown"
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    return {
-        "cpu": model,
-        "cores": len(os.sched_getaffinity(0)),
-        "loadavg": [round(v, 2) for v in os.getloadavg()],
-    }
+def load_average() -> list[float]:
+    return [round(v, 2) for v in os.getloadavg()]
 
 
 # The services' health details that say how they coped (the latest answer during the motion).
@@ -715,7 +706,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(error))
     if os.nice(0) > 0:
         _say(f"this process is niced ({os.nice(0)}): its arrival times are late by its scheduling")
-    before = machine()
+    machine = machine_info()  # the CPU, its cores, the commit, the packages: before the load starts
+    loadavg_before = load_average()
     hogs = start_load(args.load)
     try:
         if hogs:
@@ -728,11 +720,12 @@ def main(argv: list[str] | None = None) -> int:
     figures = figures_of(run, graph, args)
     figures["load"] = {
         "hogs": args.load,
-        "loadavg_before": before["loadavg"],
-        "loadavg_after": machine()["loadavg"],
-        "cpu": before["cpu"],
-        "cores": before["cores"],
+        "loadavg_before": loadavg_before,
+        "loadavg_after": load_average(),
+        "cpu": machine["cpu"],
+        "cores": machine["usable_cores"],
     }
+    figures["machine"] = machine
     print_figures(figures)
     print(json.dumps(figures))
     if not figures["samples"]["capture_to_twist"]:
