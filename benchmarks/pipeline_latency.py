@@ -254,14 +254,20 @@ def refresh_pids(session: Any, robot: str, meter: CpuMeter) -> None:
 
 
 # One busy core's worth of a process that never sleeps, and ends when its parent does (this
-# benchmark killed outright leaves no hog behind).
-HOG = "import os\nparent = os.getppid()\nwhile os.getppid() == parent:\n    for _ in range(1_000_000): pass\n"
+# benchmark killed outright leaves no hog behind). The parent's pid is given, not read at its
+# start: a parent killed while the hog's Python still starts would be pid 1 by then.
+HOG = (
+    "import os, sys\nparent = int(sys.argv[1])\n"
+    "while os.getppid() == parent:\n    for _ in range(1_000_000): pass\n"
+)
 
 
 def start_load(n: int) -> list[subprocess.Popen[bytes]]:
     """N busy processes, each in its own process group (stopped by ``stop_load``)."""
     return [
-        subprocess.Popen([sys.executable, "-c", HOG], stdin=subprocess.DEVNULL, start_new_session=True)
+        subprocess.Popen(
+            [sys.executable, "-c", HOG, str(os.getpid())], stdin=subprocess.DEVNULL, start_new_session=True
+        )
         for _ in range(n)
     ]
 
