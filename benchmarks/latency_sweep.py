@@ -16,6 +16,10 @@ line of JSON:
 
     .venv/bin/python benchmarks/latency_sweep.py [--scenarios hexagon:0.01 s-shape:0.02]
         [--latencies-ms 40-70 100-140 150-200 200-260] [--trials N] [--workers N]
+        [--modes governor off latency-only]
+
+``latency-only`` is the governor with its latency cap alone (the age cap and the corner hold out
+of play): beside ``governor`` it shows what those two add.
 """
 
 from __future__ import annotations
@@ -38,6 +42,10 @@ from shared.sim.tuning import PAPER_RMSE  # noqa: E402
 DEFAULT_SCENARIOS = ("hexagon:0.01", "s-shape:0.02")
 DEFAULT_LATENCIES_MS = ("40-70", "100-140", "150-200", "200-260")
 MODES = ("governor", "off")
+# "latency-only": the governor's cap on the latency alone, its age cap and corner hold out of play
+# (an age beyond any the safety monitor lets the arm move at): what each adds, on the same runs.
+ALL_MODES = (*MODES, "latency-only")
+OUT_OF_PLAY_S = 1e3
 # The governor slows the sensor to as little as full_speed_latency_s / latency of vmax: the
 # scenarios' time limits, sized for full speed, are stretched by this much.
 DURATION_STRETCH = 4.0
@@ -98,6 +106,11 @@ def run_one(scenario_file: str, vmax: float, mode: str, trials: int) -> dict:
     data = load_graph(FEATURE_GRAPH).model_dump(mode="json")
     if mode == "off":
         data["controller"]["latency_governor"]["enabled"] = False
+    elif mode == "latency-only":
+        governor = data["controller"]["latency_governor"]
+        governor["full_speed_age_s"] = governor["corner_hold_age_s"] = OUT_OF_PLAY_S
+    elif mode != "governor":
+        raise ValueError(f"mode {mode!r}: one of {', '.join(ALL_MODES)}")
     graph = GraphConfig.model_validate(data)
     results = run_trials(scenario_file, "vbt-mpc", trials, vmax, 0, progress=False, graph=graph)
     metrics = [r.metrics for r in results]
@@ -118,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--latencies-ms", nargs="+", default=list(DEFAULT_LATENCIES_MS), help="LO-HI [ms]")
     parser.add_argument("--trials", type=int, default=5, help="trials per run (push in trial 3)")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    parser.add_argument(
+        "--modes", nargs="+", default=list(MODES), choices=ALL_MODES, help="the governor as shipped, off, ..."
+    )
     args = parser.parse_args(argv)
     try:
         scenarios = [parse_scenario(s) for s in args.scenarios]
@@ -132,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
             (name, vmax, label, mode, str(delayed_scenario(name, latency, Path(tmp))))
             for name, vmax in scenarios
             for label, latency in latencies
-            for mode in MODES
+            for mode in args.modes
         ]
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             outcomes = list(
