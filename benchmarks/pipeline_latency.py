@@ -296,10 +296,10 @@ COPING = {
 }
 
 
-def refresh_coping(session: Any, robot: str, into: dict[str, dict[str, Any]]) -> None:
+def refresh_coping(session: Any, robot: str, into: dict[str, dict[str, Any]], timeout_s: float = 1.0) -> None:
     for service, keys in COPING.items():
         try:
-            health = query_health(session, robot, service, 1.0)
+            health = query_health(session, robot, service, timeout_s)
         except (BusError, MessageError):
             continue
         if health is not None:
@@ -418,7 +418,8 @@ def run_pipeline(graph: GraphConfig, out: Path, duration_s: float | None, hogs: 
                         if recorder.reported.is_set():
                             cpu.sample()
                             run.end_ns = time.time_ns()
-                            refresh_coping(session, graph.robot, run.coping)
+                            # The last word, with time to answer: the logger runs behind the others.
+                            refresh_coping(session, graph.robot, run.coping, timeout_s=3.0)
                         elif duration_s is not None and recorder.run_start_ns is not None:
                             if time.time_ns() - recorder.run_start_ns >= duration_s * 1e9:
                                 stop("duration")
