@@ -108,7 +108,7 @@ def run_one(scenario_file: str, vmax: float, mode: str, trials: int) -> dict:
         data["controller"]["latency_governor"]["enabled"] = False
     elif mode == "latency-only":
         governor = data["controller"]["latency_governor"]
-        governor["full_speed_age_s"] = governor["corner_hold_age_s"] = OUT_OF_PLAY_S
+        governor["full_speed_age_s"] = governor["corner_overdue_s"] = OUT_OF_PLAY_S
     elif mode != "governor":
         raise ValueError(f"mode {mode!r}: one of {', '.join(ALL_MODES)}")
     graph = GraphConfig.model_validate(data)

@@ -67,10 +67,11 @@ class LatencyGovernorSection(Strict):
     full_speed_latency_s: float = Field(0.1, gt=0.0)
     window_s: float = Field(1.0, gt=0.0)  # the largest latency of this long counts
     # The newest measurement's age (now minus its capture) past which the speed is capped too,
-    # at vmax times full_speed_age_s / age; and past which, at a corner, the sensor holds in
-    # place until a frame captured after the hold began arrives.
+    # at vmax times full_speed_age_s / age; and how far beyond the window's largest latency it
+    # may grow before, at a corner, the sensor holds in place until a frame captured after the
+    # hold began arrives.
     full_speed_age_s: float = Field(0.2, gt=0.0)
-    corner_hold_age_s: float = Field(0.25, gt=0.0)
+    corner_overdue_s: float = Field(0.15, gt=0.0)
 
 
 class ControllerNodeConfig(NodeConfig):
@@ -117,7 +118,7 @@ class ControllerNode(Node):
                 g.full_speed_latency_s if on else None,
                 g.window_s,
                 g.full_speed_age_s if on else None,
-                g.corner_hold_age_s if on else None,
+                g.corner_overdue_s if on else None,
             )
         )
         self.view: EstimateView | None = None

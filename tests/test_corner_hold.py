@@ -50,11 +50,11 @@ def test_the_speed_falls_with_the_newest_measurements_age() -> None:
     with pytest.raises(ValueError):
         LatencyGovernorConfig(full_speed_age_s=-0.1)
     with pytest.raises(ValueError):
-        LatencyGovernorConfig(corner_hold_age_s=math.nan)
+        LatencyGovernorConfig(corner_overdue_s=math.nan)
 
 
 def test_the_corner_hold_waits_for_a_frame_captured_after_it_began() -> None:
-    governor = LatencyGovernor(LatencyGovernorConfig(corner_hold_age_s=0.25))
+    governor = LatencyGovernor(LatencyGovernorConfig(corner_overdue_s=0.25))
     governor.observe(1.0, 0.95)
     assert not governor.hold(1.0, at_corner=True)
     assert not governor.hold(1.3, at_corner=False)  # stale, but away from corners: the cap only
@@ -64,9 +64,21 @@ def test_the_corner_hold_waits_for_a_frame_captured_after_it_began() -> None:
     governor.observe(1.5, 1.31)  # captured after the hold began, 190 ms late: go on
     assert not governor.hold(1.5, at_corner=True) and not governor.holding
     assert governor.holds == 1
-    off = LatencyGovernor(LatencyGovernorConfig(corner_hold_age_s=None))
+    off = LatencyGovernor(LatencyGovernorConfig(corner_overdue_s=None))
     off.observe(1.0, 0.5)
     assert not off.hold(1.0, at_corner=True)
+
+
+def test_a_latency_that_stays_high_holds_nothing() -> None:
+    """Every 15 Hz frame 250 ms late: the latency cap slows the sensor for it; the newest frame
+    is never overdue beyond that latency, so the sensor never stops (it would crawl through
+    every corner, a frame at a time)."""
+    governor = LatencyGovernor()
+    for k in range(100):  # 50 Hz steps over 2 s
+        t = 1.0 + k * 0.02
+        governor.observe(t, math.floor((t - 0.25) * 15) / 15)
+        assert not governor.hold(t, at_corner=True), t
+    assert governor.factor(3.0) == pytest.approx(0.1 / governor.latency(3.0))
 
 
 @pytest.mark.parametrize("name", sorted(CONTROLLERS))
@@ -91,9 +103,7 @@ def test_each_controller_holds_in_place_at_a_corner_and_only_there(name: str) ->
 
 
 def node(enabled: bool = True) -> ControllerNode:
-    # Held past 0.2 s (0.25 by default): a 15 Hz frame captured after the hold began then comes
-    # before the safety monitor's 0.35 s would stop the arm, whatever the step's phase.
-    governor = LatencyGovernorSection(enabled=enabled, corner_hold_age_s=0.2)
+    governor = LatencyGovernorSection(enabled=enabled)  # a frame 0.15 s overdue holds at a corner
     config = ControllerNodeConfig(name="ibvs", vmax_mps=0.01, latency_governor=governor)
     n = ControllerNode(config, make_controller("ibvs", MODEL, vmax=0.01))
     n.start(0)
@@ -138,18 +148,20 @@ def run(n: ControllerNode, corner: bool) -> list[tuple[float, float, float]]:
 
 def test_late_frames_at_a_corner_stop_the_sensor_in_place_then_it_goes_on() -> None:
     """Three frames lost (the newest grows 0.29 s old, under the safety monitor's 0.35 s): at the
-    corner v_x falls to 0 once the newest frame is 0.2 s old and comes back when the first frame
+    corner v_x falls to 0 once the newest frame is overdue and comes back when the first frame
     captured after that arrives; away from corners the sensor only slows down; with the governor
     off it drives on at full speed."""
     n = node()
     steps = run(n, corner=True)
     held = [t for t, v_x, _ in steps if v_x == 0.0]
     assert held, steps
-    assert held[0] == pytest.approx(10.34)  # the first step with the newest frame (10.13 s) 0.2 s old
+    # The newest frame (10.13 s) 0.15 s overdue: older than the window's largest latency (the
+    # 40 ms and up to two 50 Hz steps, 80 ms at most here) by more than 0.15 s, at 10.38 s.
+    assert held[0] == pytest.approx(10.38)
     assert held[-1] == pytest.approx(10.42)  # frame 156 (10.4 s) arrives at 10.44 s: it goes on
     assert all(v_x > 1e-3 for t, v_x, _ in steps if t < held[0] or t > held[-1]), steps
     details = n.health_details()
-    assert details["corner_holds"] == 1 and details["corner_held_steps"] == len(held) == 5
+    assert details["corner_holds"] == 1 and details["corner_held_steps"] == len(held) == 3
     assert not details["corner_holding"] and n.safety.running
     # Away from corners: slower (the age's cap, 0.2 s / 0.29 s at the worst) but never held.
     straight = run(node(), corner=False)

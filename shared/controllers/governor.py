@@ -23,10 +23,14 @@ keeps growing while no frame arrives (a late frame's latency is known only once 
   under it) caps the forward speed at ``vmax * full_speed_age_s / age`` too, so the sensor slows
   while it waits for a late frame, before the safety monitor's limit (0.35 s) would stop it;
 - at a corner (one the controller tracks: the features describe the contour worst there, and a
-  corner passed on a stale estimate is where contact is lost) an age past ``corner_hold_age_s``
-  holds the sensor in place (``hold``: a zero twist, the pose and the contact kept) until a
-  measurement captured after the hold began is in the estimate: the sensor has not moved since,
-  so that frame shows the contour where the sensor is, however late it arrived. Then it goes on.
+  corner passed on a stale estimate is where contact is lost) a frame overdue, the newest
+  measurement's age beyond the largest latency of the window by more than ``corner_overdue_s``
+  (0.15 s: two frame periods at 15 Hz, so one dropped frame is not), holds the sensor in place
+  (``hold``: a zero twist, the pose and the contact kept) until a measurement captured after the
+  hold began is in the estimate: the sensor has not moved since, so that frame shows the contour
+  where the sensor is, however late it arrived. Then it goes on. A latency that stays high holds
+  nothing (the cap above slows for it): held at every frame, the sensor would crawl through each
+  corner (on the hexagon at 200-260 ms, past the trial's time limit).
 
 It never stops the arm for safety: a measurement older than the safety monitor's limit does
 that (shared/safety.py), and the monitor's stop is what leaves the corner hold behind if no
@@ -44,16 +48,17 @@ from dataclasses import dataclass
 class LatencyGovernorConfig:
     """``full_speed_latency_s``: the latency up to which the forward speed is not capped [s];
     None turns that cap off. ``window_s``: how long a latency counts [s]. ``full_speed_age_s``:
-    the newest measurement's age up to which the speed is not capped [s]; ``corner_hold_age_s``:
-    the age past which the sensor holds in place at a corner [s] (None: either rule off)."""
+    the newest measurement's age up to which the speed is not capped [s]; ``corner_overdue_s``:
+    how far the age may exceed the window's largest latency before the sensor holds in place at
+    a corner [s] (None: either rule off)."""
 
     full_speed_latency_s: float | None = 0.1
     window_s: float = 1.0
     full_speed_age_s: float | None = 0.2
-    corner_hold_age_s: float | None = 0.25
+    corner_overdue_s: float | None = 0.15
 
     def __post_init__(self) -> None:
-        for name in ("full_speed_latency_s", "full_speed_age_s", "corner_hold_age_s"):
+        for name in ("full_speed_latency_s", "full_speed_age_s", "corner_overdue_s"):
             f = getattr(self, name)
             if f is not None and not (isinstance(f, int | float) and math.isfinite(f) and f > 0):
                 raise ValueError(f"{name} must be a positive time [s] or None (off), got {f!r}")
@@ -123,7 +128,7 @@ class LatencyGovernor:
     def hold(self, t: float, at_corner: bool) -> bool:
         """Whether the sensor must hold in place at time t [s] (see the module doc). ``at_corner``:
         the controller tracks a corner. Call it once a control step, after ``observe``."""
-        limit = self.config.corner_hold_age_s
+        limit = self.config.corner_overdue_s
         capture = self._latest_capture_t
         if limit is None or not at_corner or capture is None:
             self._hold_since = None
@@ -132,8 +137,8 @@ class LatencyGovernor:
             if capture > self._hold_since:  # a frame of the sensor at rest: go on
                 self._hold_since = None
             return self._hold_since is not None
-        age = self.age(t)
-        if age is not None and age > limit:
+        age, latency = self.age(t), self.latency(t)
+        if age is not None and age - (latency or 0.0) > limit:
             self._hold_since = t
             self.holds += 1
             return True
