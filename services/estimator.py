@@ -32,6 +32,12 @@ if TYPE_CHECKING:
     from services.graph import GraphConfig
 
 
+# Measurements waiting for the next step: while the joint states are stale no step runs, so the
+# oldest are dropped past this many (about 4 s of frames at 15 Hz, far older than any the
+# delayed update can still use).
+MAX_PENDING_MEASUREMENTS = 64
+
+
 class EstimatorConfig(NodeConfig):
     rate_hz: float = Field(50.0, gt=0.0)
     delayed_update: bool = True  # apply measurements at their capture time (False: at arrival)
@@ -46,6 +52,7 @@ class EstimatorConfig(NodeConfig):
 
 class EstimatorNode(Node):
     service = "estimator"
+    control_path = True
     inputs: ClassVar[Mapping[str, Input]] = {
         "measurement": Input(ContourMeasurement, "segmenter/measurement", queue=16),
         "joint_state": Input(JointState, "bridge/joint_state", queue=1, newest_only=True),
@@ -67,16 +74,29 @@ class EstimatorNode(Node):
         self.missing_frames = 0
         self.frames = 0
         self.dropped_future = 0
+        self.dropped_pending = 0  # the oldest waiting measurements, dropped past the bound
         self.init_failures = 0
+        self.fault: str | None = None  # latched by an unexpected exception: no estimate again
 
     def on_input(self, port: str, message: Any, now_ns: int) -> Emits:
         if port == "joint_state":
             self.joint_state = message
         else:
+            if len(self.pending) >= MAX_PENDING_MEASUREMENTS:
+                del self.pending[0]
+                self.dropped_pending += 1
             self.pending.append(message)
         return []
 
+    def on_fault(self, reason: str, now_ns: int) -> Emits:
+        # An estimate after a fault could be anything: none at all, so the controller stops
+        # (no estimate) within its three periods; the reason stays in health. Only a restart clears it.
+        self.fault = reason
+        return []
+
     def on_timer(self, now_ns: int) -> Emits:
+        if self.fault is not None:
+            return []
         js = self.joint_state
         # Without the arm's motion no estimate is honest: the controller will stop. A joint state
         # stamped ahead of this clock by as much is no fresher (the hosts' clocks disagree).
@@ -154,6 +174,8 @@ class EstimatorNode(Node):
         )
 
     def health_state(self) -> ServiceState:
+        if self.fault is not None:
+            return ServiceState.DEGRADED
         return ServiceState.READY if self.joint_state is not None else ServiceState.STARTING
 
     def health_details(self) -> dict[str, float | int | str | bool | None]:
@@ -163,7 +185,10 @@ class EstimatorNode(Node):
             "frames": self.frames,
             "missing_frames": self.missing_frames,
             "dropped_future": self.dropped_future,
+            "dropped_pending": self.dropped_pending,
+            "pending": len(self.pending),
             "init_failures": self.init_failures,
+            "fault": self.fault,
             **{f"updates_{k}": v for k, v in counts.items()},
         }
 

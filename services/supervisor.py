@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -36,12 +37,15 @@ from typing import IO, Any
 import numpy as np
 
 from services.graph import DEFAULT_GRAPH, SERVICES, GraphConfig, load_graph
+from services.safety_limits import waived as unsafe_waived
 from services.sensor import command_line_source
 from shared.bus import (
     BusError,
     OpenCancelledError,
     RawSample,
+    SessionWatcher,
     health_key,
+    input_problem,
     open_session,
     parse_data_key,
     query_all_health,
@@ -67,6 +71,9 @@ BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 8.0
 HEALTHY_AFTER_S = 30.0  # a child up this long has its back-off reset
 STOP_WAIT_S = 3.0  # SIGTERM, then this long, then SIGKILL
+HUNG_AFTER_S = 3.0  # a running service whose health has not answered this long is hung: restarted
+STARTUP_HUNG_S = 60.0  # one that never answered since its start (imports, a network to load)
+HEALTH_POLL_S = 1.0  # how often every service's health is asked
 ROUTER = "router"
 FOXGLOVE_PORT = 8765  # the Foxglove app's usual port
 CONFIG_ERROR = 2  # the exit code of a service whose graph section cannot be built
@@ -105,6 +112,9 @@ class Child:
     backoff_s: float = BACKOFF_START_S
     exits: list[int] = field(default_factory=list)
     failed: bool = False  # it cannot run as configured: not restarted
+    last_answer: float | None = None  # when its health last answered (monotonic), since its start
+    hangs: int = 0  # times it was found hung and killed (each then restarted)
+    hung: bool = False  # found hung, killed, not yet restarted
     _reader: threading.Thread | None = None
 
     def start(self) -> None:
@@ -119,6 +129,7 @@ class Child:
         self.pids.append(self.process.pid)
         self.started_at = time.monotonic()
         self.restart_at = None
+        self.last_answer, self.hung = None, False
         assert self.process.stdout is not None
         self._reader = threading.Thread(
             target=_prefix_lines, args=(self.name, self.process.stdout), name=f"log-{self.name}", daemon=True
@@ -160,6 +171,28 @@ class Child:
         _log(f"{self.name} exited ({how}); restarting in {self.backoff_s:.1f} s")
         self.restart_at = now + self.backoff_s
         self.backoff_s = min(2.0 * self.backoff_s, BACKOFF_MAX_S)
+
+    def unanswered_s(self, now: float) -> float:
+        """How long its health has been silent: since the last answer, else since its start."""
+        return now - (self.started_at if self.last_answer is None else self.last_answer)
+
+    def is_hung(self, now: float, hung_after_s: float) -> bool:
+        """Running, yet its health silent for ``hung_after_s`` (``STARTUP_HUNG_S`` before a first
+        answer): stopped (SIGSTOP), deadlocked, or stuck in a handler."""
+        if not self.alive() or self.hung:
+            return False
+        limit = hung_after_s if self.last_answer is not None else max(hung_after_s, STARTUP_HUNG_S)
+        return self.unanswered_s(now) > limit
+
+    def kill_hung(self) -> None:
+        """SIGKILL its group (a stopped process takes no SIGTERM); :meth:`check` then sees the exit
+        and restarts it as it would any that died."""
+        p = self.process
+        if p is None:
+            return
+        self.hangs += 1
+        self.hung = True
+        _signal_group(p.pid, signal.SIGKILL)
 
     def stop(self, wait_s: float = STOP_WAIT_S) -> None:
         """SIGTERM, wait, then SIGKILL the whole process group."""
@@ -246,6 +279,10 @@ class BusWatch:
         self.safety: SafetyStatus | None = None
         self._newest_measurement_ns: int | None = None
         self.rejected = 0
+        # Whom to trust: the sessions of the services (set once the supervisor's session is open;
+        # until then nothing is taken). Rejections and invalid reports go in the summary.
+        self.sessions: SessionWatcher | None = None
+        self.errors: list[str] = []
 
     def on_sample(self, sample: RawSample) -> None:
         parsed = parse_data_key(sample.key)
@@ -257,9 +294,19 @@ class BusWatch:
             return
         try:
             message = decode(model, sample.payload)
-        except MessageError:
+        except MessageError as error:
             with self.lock:
                 self.rejected += 1
+                self._error(f"{service}/{stream}: {error}")
+            return
+        live = {} if self.sessions is None else self.sessions.sessions(service)
+        why = input_problem(service, live, message.header, time.time_ns())
+        if why is None and isinstance(message, TrialReport):
+            why = report_problem(message)
+        if why is not None:
+            with self.lock:
+                self.rejected += 1
+                self._error(f"{service}/{stream} rejected ({why[0]}): {why[1]}")
             return
         with self.lock:
             if isinstance(message, TwistCommand):
@@ -280,10 +327,36 @@ class BusWatch:
                     self.run_start_ns = message.header.stamp_ns - round(message.t_s * 1e9)
                 self.status = message
             elif isinstance(message, TrialReport):
-                self.report = message
+                if self.report is None:  # the first valid one: a later one never overwrites it
+                    self.report = message
+                else:
+                    self._error("referee/report: a second report, ignored")
+
+    def _error(self, text: str) -> None:
+        """Kept for the summary (under the lock); the first few only."""
+        if len(self.errors) < MAX_SUMMARY_ERRORS:
+            self.errors.append(text[:300])
 
     def _t(self, stamp_ns: int) -> float | None:
         return None if self.run_start_ns is None else round((stamp_ns - self.run_start_ns) / 1e9, 3)
+
+
+MAX_SUMMARY_ERRORS = 32
+REPORT_RMSE = ("r", "beta", "alpha", "delta")
+
+
+def report_problem(report: TrialReport) -> tuple[str, str] | None:
+    """What makes a referee's report unusable for the summary, or None: its completion and RMSE."""
+    metrics = report.metrics
+    completion = metrics.get("completion")
+    if not isinstance(completion, int | float) or not 0.0 <= completion <= 1.0:
+        return "invalid_report", f"completion {completion!r} is not a share in [0, 1]"
+    rmse = metrics.get("rmse")
+    if not isinstance(rmse, dict) or set(rmse) != set(REPORT_RMSE):
+        return "invalid_report", f"rmse must hold {list(REPORT_RMSE)}, got {rmse!r}"[:200]
+    if not all(isinstance(v, int | float) and math.isfinite(v) and v >= 0 for v in rmse.values()):
+        return "invalid_report", f"rmse values must be finite and >= 0, got {rmse!r}"[:200]
+    return None
 
 
 WATCHED: dict[tuple[str, str], type[Message]] = {
@@ -301,8 +374,11 @@ class _RouterDownError(Exception):
 class Supervisor:
     """Runs the graph's services as children and watches them (see the module docstring)."""
 
-    def __init__(self, graph: GraphConfig, out: Path, names: Sequence[str]) -> None:
+    def __init__(
+        self, graph: GraphConfig, out: Path, names: Sequence[str], hung_after_s: float = HUNG_AFTER_S
+    ) -> None:
         self.graph = graph
+        self.hung_after_s = hung_after_s
         self.out = out
         self.names = list(names)
         self.watch = BusWatch()
@@ -319,6 +395,8 @@ class Supervisor:
         earlier = set(self.out.glob("*.mcap"))  # an earlier run's recording is not this run's report
         config = self.out / "graph.json"
         config.write_text(self.graph.to_json())
+        for text in unsafe_waived(self.graph):
+            _log(f"warning: unsafe_override: {text}")
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         code = 0
@@ -335,6 +413,7 @@ class Supervisor:
             with open_session(
                 self.graph.bus, "tool", wake=self._wake, cancelled=lambda: self.stop_signal is not None
             ) as session:
+                self.watch.sessions = SessionWatcher(session, self.graph.robot)
                 # Only the streams it reads (not the frames: 8 MB/s it has no use for).
                 subscribers = [
                     subscribe_robot(session, self.graph.robot, self.watch.on_sample, pattern=f"{s}/{t}")
@@ -356,6 +435,7 @@ class Supervisor:
                     queryable.undeclare()
                     for subscriber in subscribers:
                         subscriber.close()
+                    self.watch.sessions.close()
         except _RouterDownError:
             if self.stop_signal is None:  # a signal during the wait is a stop, not a router failure
                 _log("the router did not come up: stopping")
@@ -431,9 +511,10 @@ class Supervisor:
             if report is not None:
                 _log(f"the referee says: {report.end_reason}")
                 return 0
-            if now - last_health >= 2.0:
+            if now - last_health >= HEALTH_POLL_S:
                 last_health = now
                 alive = self._poll_health(session)
+                self._restart_hung(time.monotonic())
                 if not all_alive_logged and set(self.graph.nodes) <= alive:
                     all_alive_logged = True
                     _log(f"every service is up after {now - self.t_start:.1f} s: the run starts")
@@ -454,6 +535,11 @@ class Supervisor:
         except Exception as error:  # the bus is going away: keep what was measured
             _log(f"health query failed: {type(error).__name__}: {error}")
             return set()
+        now = time.monotonic()
+        for name in answers:
+            child = self.children.get(name)
+            if child is not None and child.alive():
+                child.last_answer = now
         with self.watch.lock:
             running = self.watch.run_start_ns is not None and self.watch.report is None
         for name, health in answers.items():
@@ -461,6 +547,15 @@ class Supervisor:
             if running and stream is not None and stream in health.rates_hz and name in self.rates:
                 self.rates[name].append(health.rates_hz[stream])
         return {name for name, health in answers.items() if health.state != ServiceState.STARTING}
+
+    def _restart_hung(self, now: float) -> None:
+        for child in self.children.values():
+            if child.name != ROUTER and child.is_hung(now, self.hung_after_s):
+                _log(
+                    f"{child.name} (pid {child.pid}) is hung: its health has not answered for "
+                    f"{child.unanswered_s(now):.1f} s; killing it"
+                )
+                child.kill_hung()
 
     def _ask_for_report(self, session: Any) -> None:
         """Interrupted: the referee's metrics of the run so far."""
@@ -472,20 +567,32 @@ class Supervisor:
             _log(f"no report from the referee: {error}")
             return
         if "metrics" in answer:
-            with self.watch.lock:
-                self.watch.report = TrialReport(
+            try:
+                report = TrialReport(
                     header=Header(stamp_ns=time.time_ns()),
                     end_reason=answer["end_reason"],
                     metrics=answer["metrics"],
                 )
+            except (KeyError, ValueError, TypeError) as error:
+                report, why = None, ("invalid_report", f"{type(error).__name__}: {error}")
+            else:
+                why = report_problem(report)
+            with self.watch.lock:
+                if why is not None:
+                    self.watch._error(f"referee/metrics rejected ({why[0]}): {why[1]}")
+                elif self.watch.report is None:
+                    self.watch.report = report
 
     def _answer_health(self, query: Any) -> None:
         # On a Zenoh thread: nothing may escape.
         try:
             details: dict[str, float | int | str | bool | None] = {}
+            now = time.monotonic()
             for name, child in list(self.children.items()):
                 details[f"restarts.{name}"] = child.restarts
                 details[f"pid.{name}"] = child.pid
+                details[f"hangs.{name}"] = child.hangs
+                details[f"hung.{name}"] = child.hung or child.is_hung(now, self.hung_after_s)
             health = Health(
                 header=Header(stamp_ns=time.time_ns()),
                 service=SUPERVISOR,
@@ -518,6 +625,7 @@ class Supervisor:
             report = self.watch.report
             latencies = list(self.watch.latencies_ms)
             stops = list(self.watch.stops)
+            errors = list(self.watch.errors)
         trials = []
         if report is not None:
             metrics = dict(report.metrics)
@@ -532,6 +640,7 @@ class Supervisor:
                 "pid": None if child is None else (child.pids[-1] if child.pids else None),
                 "pids": [] if child is None else child.pids,
                 "restarts": 0 if child is None else child.restarts,
+                "hangs": 0 if child is None else child.hangs,  # of the restarts, those for a hang
                 "rate_hz": float(np.median(rates)) if rates else None,
             }
         return {
@@ -545,6 +654,8 @@ class Supervisor:
             "services": services,
             "latency_ms": {"capture_to_twist": percentiles(latencies)},
             "safety_stops": stops,
+            "unsafe_override": unsafe_waived(graph),  # the sane limits the graph waived
+            "errors": errors,
             "recording": sorted(str(p) for p in self.out.glob("*.mcap")),
             "wall_time_s": round(time.monotonic() - self.t_start, 2),
         }
@@ -552,7 +663,7 @@ class Supervisor:
     def _print_summary(self, summary: dict[str, Any]) -> None:
         trial = summary["trials"][0] if summary["trials"] else None
         if trial is not None:
-            rmse = ", ".join(f"{k} {v:.3g}" for k, v in trial["rmse"].items())
+            rmse = ", ".join(f"{k} {v:.3g}" for k, v in trial.get("rmse", {}).items())
             _log(f"{trial['end_reason']}, completion {trial['completion']:.0%}, rmse {rmse}")
         latency = summary["latency_ms"]["capture_to_twist"]
         if latency["median"] is not None:
@@ -637,6 +748,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         default="127.0.0.1",
         help="where the live view listens (0.0.0.0 for a Foxglove app on another machine)",
     )
+    up.add_argument(
+        "--hung-after",
+        type=float,
+        default=HUNG_AFTER_S,
+        metavar="S",
+        help=f"restart a service whose health has not answered this long (default {HUNG_AFTER_S:g} s)",
+    )
     up.set_defaults(func=cmd_up)
 
 
@@ -664,7 +782,9 @@ def cmd_up(args: argparse.Namespace) -> int:
         if args.foxglove is not None:
             graph = with_live_view(graph, args.foxglove, args.foxglove_host)
         names = parse_only(args.only, graph)
+        if not (args.hung_after >= 2 * HEALTH_POLL_S and args.hung_after < 3600):
+            raise ValueError(f"--hung-after must be {2 * HEALTH_POLL_S:g} to 3600 s, got {args.hung_after:g}")
     except ValueError as error:
         print(f"vbt up: {error}", file=sys.stderr)
         return 2
-    return Supervisor(graph, out, names).run()
+    return Supervisor(graph, out, names, args.hung_after).run()

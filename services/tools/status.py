@@ -5,12 +5,14 @@ for another graph, e.g. the ``DIR/graph.json`` that `vbt up` writes).
 
 - ``vbt status [--json] [--require NAME ...]``: each service's liveliness and health (its state,
   rates, counts of rejected inputs, latest errors, the CPU priority it runs at: "nice 5", "fifo
-  20"), and, when `vbt up` runs it, its pid and restarts. With ``--json``:
-  ``{"services": {NAME: {"alive", "pid", "restarts", "health"}}}``.
+  20"), and, when `vbt up` runs it, its pid and restarts; "hung" for one whose liveliness token
+  is up but whose health does not answer (`vbt up` restarts it after ``--hung-after``). With
+  ``--json``: ``{"services": {NAME: {"alive", "hung", "pid", "restarts", "health"}}}``.
   Exit 1 if a ``--require``d service is not alive (docker compose's health checks), or when the
   bus cannot be reached.
-- ``vbt resume``: asks the controller to resume after a safety stop (a real-robot graph resumes
-  only on request). It says whether it resumed, or what still blocks it.
+- ``vbt resume``: asks the bridge's latch and the controller to resume after a safety stop (a
+  real-robot graph resumes only on request; services/resume.py). It says whether it resumed, or
+  what still blocks it.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import sys
 from typing import Any
 
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
+from services.resume import request_resume
 from shared.bus import BusError, alive_services, open_session, query_all_health, request
 from shared.messages import Health
 from shared.pipeline.priority import describe
@@ -84,8 +87,12 @@ def collect_status(graph: GraphConfig, timeout_s: float = 1.0) -> dict[str, Any]
     for name in names:
         h = health.get(name)
         restarts = details.get(f"restarts.{name}")
+        # Hung: its token is up (its process and its Zenoh session live) but its health does not
+        # answer (stopped, deadlocked, stuck in a handler), or the supervisor found it so.
+        hung = (name in alive and h is None) or details.get(f"hung.{name}") is True
         services[name] = {
             "alive": name in alive,
+            "hung": hung,
             "pid": h.pid if h is not None else details.get(f"pid.{name}"),
             "restarts": int(restarts) if isinstance(restarts, int | float) else None,
             "health": _health_json(h),
@@ -105,8 +112,9 @@ def _table(status: dict[str, Any]) -> str:
         rejected = sum(h.get("rejected", {}).values()) if h else 0
         errors = h.get("errors", [])
         tail = rates + (f"; {rejected} rejected" if rejected else "") + (f"; {errors[-1]}" if errors else "")
+        state = "hung" if s.get("hung") else h.get("state", "-")
         rows.append(
-            f"{name:<11} {'yes' if s['alive'] else 'NO':<6} {h.get('state', '-'):<9} "
+            f"{name:<11} {'yes' if s['alive'] else 'NO':<6} {state:<9} "
             f"{s['pid'] if s['pid'] is not None else '-':>7} "
             f"{s['restarts'] if s['restarts'] is not None else '-':>8} "
             f"{describe(h.get('details', {})) if h else '-':<9} {tail}"
@@ -140,7 +148,8 @@ def cmd_resume(args: argparse.Namespace) -> int:
         graph = _tool_graph(args.config)
         check_router(graph)
         with open_session(graph.bus, "tool") as session:
-            answer = request(session, graph.robot, "controller", "resume", args.timeout)
+            robot, timeout = graph.robot, args.timeout
+            answer = request_resume(lambda service, name: request(session, robot, service, name, timeout))
     except ValueError as error:
         print(f"vbt resume: {error}", file=sys.stderr)
         return 2
@@ -148,12 +157,12 @@ def cmd_resume(args: argparse.Namespace) -> int:
         print(f"vbt resume: {error}", file=sys.stderr)
         return 1
     if "error" in answer:
-        print(f"vbt resume: the controller failed: {answer['error']}", file=sys.stderr)
+        print(f"vbt resume: {answer['error']}", file=sys.stderr)
         return 1
     if answer.get("resumes"):
         print("resumed: the controller moves the arm again")
         return 0
-    if answer.get("mode") == "running":
+    if answer.get("mode") == "running" and not answer.get("latched") and answer.get("blocked_by") is None:
         print("the controller is running: nothing to resume")
         return 0
     print(f"not resumed ({answer.get('mode')}): {answer.get('blocked_by')}")

@@ -577,8 +577,12 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur of a float32 image; large sigmas at half resolution (same result, faster)."""
     if sigma < 6.0:
         return cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
-    h, w = img.shape[:2]
-    small = cv2.pyrDown(img)
+    return _blur_half(cv2.pyrDown(img), sigma, img.shape)
+
+
+def _blur_half(small: np.ndarray, sigma: float, shape: tuple[int, ...]) -> np.ndarray:
+    """:func:`_blur`'s large-sigma path from the image's ``cv2.pyrDown`` (full size ``shape``)."""
+    h, w = shape[:2]
     # pyrDown / pyrUp each add about 1 px (full resolution) of Gaussian blur.
     small = cv2.GaussianBlur(
         small, (0, 0), math.sqrt(max(sigma**2 - 2.0, 1.0)) / 2.0, borderType=cv2.BORDER_REFLECT
@@ -676,6 +680,12 @@ class TactileRenderer:
         self._lights_mz = (-self._lights[:, 2]).astype(np.float32)
         self._mix_scaled = (self._mix / self._flat[:, None]).T.astype(np.float32)  # (light, channel)
         self._ambient_scaled = (self._ambient / self._flat).astype(np.float32)
+        # The same as cv2.transform matrices: per light (x, y, -z) of its direction; per channel
+        # the lights' responses and the ambient share as the affine column.
+        rows = np.stack([self._lights_x, self._lights_y, self._lights_mz], axis=1)
+        self._light_rows = rows.astype(np.float32)
+        self._mix_affine = np.hstack([self._mix_scaled.T, self._ambient_scaled[:, None]]).astype(np.float32)
+        self._noise_gain = np.diag(self._noise_std).astype(np.float32)  # per channel, as a transform
         # Camera noise: a bank of several frames' worth of normal deviates, redrawn from ``rng``
         # every few frames; each frame takes a random window of it (drawing 230k normals per frame
         # would be a third of the frame's time).
@@ -740,9 +750,20 @@ class TactileRenderer:
         return self._noise_bank[start : start + n].reshape(shape)
 
     def _kernel(self, load: np.ndarray) -> np.ndarray:
-        out = np.zeros_like(load)
+        # The half-resolution image is shared by the large scales (_blur would make it for each).
+        small = None
+        out: np.ndarray | None = None
         for w, sigma in zip(self._weights, self.params.gel_sigmas_px, strict=True):
-            out += w * _blur(load, sigma)
+            if sigma < 6.0:
+                part = _blur(load, sigma)
+            else:
+                small = cv2.pyrDown(load) if small is None else small
+                part = _blur_half(small, sigma, load.shape)
+            if out is None:
+                out = np.float32(w) * part
+            else:
+                out += np.float32(w) * part
+        assert out is not None  # RenderParams has at least one scale
         return out
 
     def shading(self, h: np.ndarray) -> np.ndarray:
@@ -755,18 +776,14 @@ class TactileRenderer:
         zx = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE) * scale
         zy = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE) * scale
         inv_norm = 1.0 / np.sqrt(1.0 + zx * zx + zy * zy)
-        # Normal toward the camera: (zx, zy, -1) / norm; a Lambert term per light, all at once.
-        lam = self._lam
-        np.multiply(zx[..., None], self._lights_x, out=lam)
-        lam += zy[..., None] * self._lights_y
-        lam += self._lights_mz
-        lam *= inv_norm[..., None]
+        # The unit normal toward the camera, (zx, zy, -1) / norm with its z negated, per pixel; a
+        # Lambert term per light is one 3 x 3 transform of it (cv2.transform: numpy's broadcasting
+        # over a trailing axis of 3 took 10 times as long as the rest of the frame).
+        normal = cv2.merge([zx * inv_norm, zy * inv_norm, inv_norm])
+        lam = cv2.transform(normal, self._light_rows, dst=self._lam)
         np.maximum(lam, 0.0, out=lam)
         # Each channel: its ambient share plus its response to each light, over the flat gel's.
-        shade = self._shade
-        np.matmul(lam.reshape(-1, 3), self._mix_scaled, out=shade.reshape(-1, 3))
-        shade += self._ambient_scaled
-        return shade
+        return cv2.transform(lam, self._mix_affine, dst=self._shade)
 
     def render(
         self,
@@ -794,7 +811,7 @@ class TactileRenderer:
             img = self.background.copy()
         if p.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
-        img += self._noise(img.shape) * self._noise_std
+        img += cv2.transform(self._noise(img.shape), self._noise_gain)
         rgb = np.clip(img + 0.5, 0.0, 255.0).astype(np.uint8)
         depth = (np.float32(k.z_rest) - h).astype(np.float32)
         contour_px, s1, s2, xi = self._ground_truth(crest, depth)
