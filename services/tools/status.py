@@ -4,8 +4,10 @@ Both join the bus as a client of the graph's router (``config/sim.toml`` by defa
 for another graph, e.g. the ``DIR/graph.json`` that `vbt up` writes).
 
 - ``vbt status [--json] [--require NAME ...]``: each service's liveliness and health (its state,
-  rates, counts of rejected inputs, latest errors), and, when `vbt up` runs it, its pid and
-  restarts. With ``--json``: ``{"services": {NAME: {"alive", "pid", "restarts", "health"}}}``.
+  rates, counts of rejected inputs, latest errors, the CPU priority it runs at: "nice 5", "fifo
+  20"), and, when `vbt up` runs it, its pid and restarts; "hung" for one whose liveliness token
+  is up but whose health does not answer (`vbt up` restarts it after ``--hung-after``). With
+  ``--json``: ``{"services": {NAME: {"alive", "hung", "pid", "restarts", "health"}}}``.
   Exit 1 if a ``--require``d service is not alive (docker compose's health checks), or when the
   bus cannot be reached.
 - ``vbt resume``: asks the bridge's latch and the controller to resume after a safety stop (a
@@ -25,6 +27,7 @@ from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
 from services.resume import request_resume
 from shared.bus import BusError, alive_services, open_session, query_all_health, request
 from shared.messages import Health
+from shared.pipeline.priority import describe
 
 TOOL_TIMEOUT_S = 2.0
 SUPERVISOR = "supervisor"
@@ -84,8 +87,12 @@ def collect_status(graph: GraphConfig, timeout_s: float = 1.0) -> dict[str, Any]
     for name in names:
         h = health.get(name)
         restarts = details.get(f"restarts.{name}")
+        # Hung: its token is up (its process and its Zenoh session live) but its health does not
+        # answer (stopped, deadlocked, stuck in a handler), or the supervisor found it so.
+        hung = (name in alive and h is None) or details.get(f"hung.{name}") is True
         services[name] = {
             "alive": name in alive,
+            "hung": hung,
             "pid": h.pid if h is not None else details.get(f"pid.{name}"),
             "restarts": int(restarts) if isinstance(restarts, int | float) else None,
             "health": _health_json(h),
@@ -96,7 +103,8 @@ def collect_status(graph: GraphConfig, timeout_s: float = 1.0) -> dict[str, Any]
 def _table(status: dict[str, Any]) -> str:
     rows = [f"robot {status['robot']}" + (" (under vbt up)" if status["supervised"] else "")]
     rows.append(
-        f"{'service':<11} {'alive':<6} {'state':<9} {'pid':>7} {'restarts':>8}  rates [Hz], rejected, errors"
+        f"{'service':<11} {'alive':<6} {'state':<9} {'pid':>7} {'restarts':>8} {'priority':<9} "
+        "rates [Hz], rejected, errors"
     )
     for name, s in status["services"].items():
         h = s["health"] or {}
@@ -104,10 +112,12 @@ def _table(status: dict[str, Any]) -> str:
         rejected = sum(h.get("rejected", {}).values()) if h else 0
         errors = h.get("errors", [])
         tail = rates + (f"; {rejected} rejected" if rejected else "") + (f"; {errors[-1]}" if errors else "")
+        state = "hung" if s.get("hung") else h.get("state", "-")
         rows.append(
-            f"{name:<11} {'yes' if s['alive'] else 'NO':<6} {h.get('state', '-'):<9} "
+            f"{name:<11} {'yes' if s['alive'] else 'NO':<6} {state:<9} "
             f"{s['pid'] if s['pid'] is not None else '-':>7} "
-            f"{s['restarts'] if s['restarts'] is not None else '-':>8}  {tail}"
+            f"{s['restarts'] if s['restarts'] is not None else '-':>8} "
+            f"{describe(h.get('details', {})) if h else '-':<9} {tail}"
         )
     return "\n".join(rows)
 

@@ -122,6 +122,7 @@ from shared.messages import (
 )
 from shared.pipeline.config import BusConfig, check_robot_name
 from shared.pipeline.node import NS, Emit, Node, handle_fault
+from shared.pipeline.priority import current_priority
 
 RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldest go
 # A recorder's loop wakes for a batch of samples, not for each (a wake-up per sample was a third of
@@ -782,6 +783,7 @@ class _Executor:
         details["executor.callback_errors"] = sum(p.subscriber.callback_errors for p in self._ports)
         for port in self._ports:
             details[f"executor.dropped.{port.name}"] = port.subscriber.dropped
+            details[f"executor.queued.{port.name}"] = len(port.subscriber.queue)  # a soak watches these
         for key, count in self._rejections.items():
             details[f"executor.rejected.{key}"] = count
         if self._log_publisher is not None:
@@ -790,4 +792,6 @@ class _Executor:
             # A recorder that falls behind loses the oldest samples: its health must say so.
             details["executor.dropped.recording"] = self._recording.queue.dropped
             details["executor.received.recording"] = self._recording.queue.received
+            details["executor.queued.recording"] = len(self._recording.queue)
+        details.update(current_priority())  # what the process runs at (`vbt status` shows it)
         return details
