@@ -73,6 +73,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--out", default=None, help="contours, failures and results.json (default: a temp dir)"
     )
     parser.add_argument("--write", action="store_true", help=f"write the table into {DOC.relative_to(REPO)}")
+    parser.add_argument(
+        "--write-from",
+        metavar="RESULTS",
+        default=None,
+        help="write the table of an earlier run's OUT/results.json (its command and machine in the header)",
+    )
     args = parser.parse_args(argv)
     if args.jobs is not None and args.jobs < 1:
         parser.error(f"--jobs must be at least 1, got {args.jobs}")
@@ -110,8 +116,31 @@ def table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def write_saved(path: Path) -> int:
+    """The table of a saved run, under the header of the run that measured it."""
+    try:
+        summary = json.loads(path.read_text())
+        command, info = summary["command"], summary["machine"]
+        write_section(
+            DOC,
+            "generalization-image"
+            if summary["runs"] and all(r["level"] == "image" for r in summary["runs"])
+            else "generalization",
+            table(summary),
+            command,
+            info,
+        )
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        print(f"generalization.py: {path}: not a results.json of this benchmark ({error!r})", file=sys.stderr)
+        return 2
+    print(f"wrote {DOC}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.write_from is not None:
+        return write_saved(Path(args.write_from))
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="generalization-"))
     n = max(args.count, args.image_count)
     contours = contour_set(args.seed, n, out / "contours", args.spec)
@@ -145,8 +174,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("generalization.py: interrupted", file=sys.stderr)
         return 130
+    command = "python benchmarks/generalization.py " + " ".join(sys.argv[1:] if argv is None else argv)
     summary = {
         "benchmark": "generalization",
+        "command": command.strip(),
         "seed": args.seed,
         **aggregate(contours[:n], results, out / "failures"),
         "wall_s": round(time.perf_counter() - start, 1),
@@ -155,8 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     if args.write:
-        command = "python benchmarks/generalization.py " + " ".join(sys.argv[1:] if argv is None else argv)
-        write_section(DOC, "generalization", table(summary), command.strip())
+        section = "generalization-image" if not args.count else "generalization"
+        write_section(DOC, section, table(summary), summary["command"])
     print(json.dumps(summary))
     return 0
 

@@ -124,16 +124,19 @@ def provenance_header(command: str, info: dict[str, object] | None = None) -> st
 _MARK = "<!-- {} {} -->"
 
 
-def write_section(path: str | Path, name: str, body: str, command: str) -> Path:
+def write_section(
+    path: str | Path, name: str, body: str, command: str, info: dict[str, object] | None = None
+) -> Path:
     """Write ``body`` under a provenance header for ``command`` between the markers
     ``<!-- BEGIN name -->`` and ``<!-- END name -->`` of the Markdown page ``path``: the block is
     replaced where it stands, or appended to the page (made if missing); the rest of the page is
-    kept byte for byte."""
+    kept byte for byte. ``info``: the machine the figures were measured on, when they were saved
+    by an earlier run (default: this one, now)."""
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise ValueError(f"section name {name!r}: letters, digits, '_', '.' and '-' only")
     path = Path(path)
     begin, end = _MARK.format("BEGIN", name), _MARK.format("END", name)
-    block = f"{begin}\n{provenance_header(command)}\n{body.rstrip()}\n{end}"
+    block = f"{begin}\n{provenance_header(command, info)}\n{body.rstrip()}\n{end}"
     text = path.read_text() if path.exists() else ""
     start = text.find(begin)
     if start >= 0:
