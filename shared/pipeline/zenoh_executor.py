@@ -123,6 +123,7 @@ from shared.messages import (
 from shared.pipeline.config import BusConfig, check_robot_name
 from shared.pipeline.heartbeat import Heartbeat
 from shared.pipeline.node import NS, Emit, Node, handle_fault
+from shared.pipeline.priority import current_priority
 
 RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldest go
 # A recorder's loop wakes for a batch of samples, not for each (a wake-up per sample was a third of
@@ -810,4 +811,5 @@ class _Executor:
             details["executor.dropped.recording"] = self._recording.queue.dropped
             details["executor.received.recording"] = self._recording.queue.received
             details["executor.queued.recording"] = len(self._recording.queue)
+        details.update(current_priority())  # what the process runs at (`vbt status` shows it)
         return details
