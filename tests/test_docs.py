@@ -46,8 +46,10 @@ def documents() -> list[Path]:
 
 
 def prose(text: str) -> str:
-    """The text without code blocks (a command's output may name anything)."""
-    return re.sub(r"```.*?```", "", text, flags=re.S)
+    """The text without code blocks (a command's output may name anything) and without the
+    provenance headers a command writes (naming the machine is their job)."""
+    text = re.sub(r"```.*?```", "", text, flags=re.S)
+    return re.sub(r"^\*Written by `[^\n]*$", "", text, flags=re.M)
 
 
 def tables(text: str) -> list[tuple[int, list[list[str]]]]:
@@ -120,6 +122,8 @@ def test_the_checks_catch_what_they_are_for() -> None:
     assert all(any(re.search(p, bad, flags=re.I) for p in TRACKER) for bad in ("see issue 10", "as in #12"))
     fine = "a Zenoh session, the session's timeout, a machine slower than yours, a `#` heading, &#3;"
     assert not any(re.search(p, fine, flags=re.I) for p in HISTORY + TRACKER)
+    header = "*Written by `vbt experiments --write` on 2026-12-24 21:09 UTC, commit 0: AMD EPYC, 2 cores.*"
+    assert prose(f"text\n{header}\nmore") == "text\n\nmore"  # the machine named where it belongs
     table = "text\n\n| a | b | c |\n|---|---|---|\n| x | 0.117 | 0.090 ± 0.022 |\n"
     assert figure_tables(table) and not COMMAND.search(context(table, 2))
     assert COMMAND.search(context("`vbt experiments` made it:\n" + table, 3))
