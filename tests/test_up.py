@@ -111,7 +111,7 @@ def make_setup(tmp_path: Path, length_m: float = 0.06, **referee: Any) -> Setup:
     return Setup(path, scenario, tmp_path / "out", port, robot, tuple(graph.nodes))
 
 
-def vbt(*args: str, cwd: Path = REPO, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
+def vbt(*args: str, cwd: Path = REPO, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run([*NICE, *VBT, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout_s)
 
 
@@ -511,13 +511,11 @@ def test_ctrl_c_ends_the_wait_for_a_router_that_never_answers(tmp_path: Path) ->
 def test_status_and_resume_without_a_router_say_it_is_not_up(tmp_path: Path) -> None:
     setup = make_setup(tmp_path)  # nothing listens on its port
     for command in ("status", "resume"):
-        t0 = time.monotonic()
-        result = vbt(command, "--config", str(setup.graph))
-        took_s = time.monotonic() - t0
+        # It answers, not hangs (the generous timeout); how soon is load's (21 s seen at a load of 25).
+        result = vbt(command, "--config", str(setup.graph), timeout_s=120.0)
         assert result.returncode == 1, (command, result.stdout, result.stderr)
         assert "the pipeline is not up" in result.stderr, result.stderr
         assert f"tcp/127.0.0.1:{setup.port}" in result.stderr
-        assert took_s < 20.0, f"vbt {command}: {took_s:.1f} s"  # not a hang; the time is load's
 
 
 def test_a_relative_scenario_path_reaches_the_services(tmp_path: Path) -> None:
