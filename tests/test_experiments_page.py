@@ -54,6 +54,6 @@ def test_the_header_names_the_command_as_given() -> None:
     parser = build_parser()
     args = parser.parse_args(["experiments", "--only", "s-shape", "--measurement-model", "white", "--write"])
     assert experiments_command(args) == "vbt experiments --only s-shape --measurement-model white --write"
-    args = parser.parse_args(["experiments", "--tables-only", "--write", "x.md"])
-    assert experiments_command(args) == "vbt experiments --tables-only --write x.md"
+    args = parser.parse_args(["experiments", "--out", "r", "--tables-only", "--write", "x.md"])
+    assert experiments_command(args) == "vbt experiments --out r --tables-only --write x.md"
     assert parser.parse_args(["experiments"]).write is None

@@ -261,6 +261,7 @@ PAGE_SECTIONS = {
     "white": "## White noise (the paper's Table I: 10.4 px, 0.034 rad)",
 }
 DEFAULT_PAGE = "docs/results.md"
+DEFAULT_OUT = "runs/experiments"
 
 
 def experiments_command(args: argparse.Namespace) -> str:
@@ -270,6 +271,10 @@ def experiments_command(args: argparse.Namespace) -> str:
         parts.append("--only " + " ".join(args.only))
     if args.measurement_model:
         parts.append(f"--measurement-model {args.measurement_model}")
+    if args.out != DEFAULT_OUT:
+        parts.append(f"--out {args.out}")
+    if getattr(args, "cluster", None):
+        parts.append(f"--cluster {args.cluster}")
     if args.tables_only:
         parts.append("--tables-only")
     parts.append("--write" if args.write == DEFAULT_PAGE else f"--write {args.write}")
@@ -314,7 +319,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "experiments", help="rerun the paper's simulation findings and write the tables"
     )
     experiments.add_argument("--only", nargs="+", default=None, help="experiments to run (default: all)")
-    experiments.add_argument("--out", default="runs/experiments")
+    experiments.add_argument("--out", default=DEFAULT_OUT)
     experiments.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     add_cluster_argument(experiments)
     experiments.add_argument(
