@@ -782,6 +782,7 @@ class _Executor:
         details["executor.callback_errors"] = sum(p.subscriber.callback_errors for p in self._ports)
         for port in self._ports:
             details[f"executor.dropped.{port.name}"] = port.subscriber.dropped
+            details[f"executor.queued.{port.name}"] = len(port.subscriber.queue)  # a soak watches these
         for key, count in self._rejections.items():
             details[f"executor.rejected.{key}"] = count
         if self._log_publisher is not None:
@@ -790,4 +791,5 @@ class _Executor:
             # A recorder that falls behind loses the oldest samples: its health must say so.
             details["executor.dropped.recording"] = self._recording.queue.dropped
             details["executor.received.recording"] = self._recording.queue.received
+            details["executor.queued.recording"] = len(self._recording.queue)
         return details
