@@ -10,7 +10,7 @@ from mcap.reader import make_reader
 
 from services.cli import main
 from services.logger import LoggerConfig, LoggerNode
-from services.tools.ros2_export import MODELS, export_ros2
+from services.tools.ros2_export import MODELS, RAW_ENCODINGS, export_ros2
 from shared.messages import Health, ServiceState, decode, encode
 from shared.recording import RecordingReader
 from shared.ros2 import wire
@@ -27,7 +27,7 @@ def expected_bag(recording: Path, distro: str, namespace: str) -> dict[str, list
     reader = RecordingReader(recording)
     for m in reader.messages():
         model = MODELS.get(m.schema_name)
-        if model is None or reader.channels[m.channel_id].message_encoding != "msgpack":
+        if model is None or reader.channels[m.channel_id].message_encoding not in RAW_ENCODINGS:
             continue
         try:
             message = decode(model, m.data)

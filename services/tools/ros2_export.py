@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from services.ros2 import Ros2Config, namespace_of
+from shared.frame_codec import FRAME_ENCODING
 from shared.messages import (
     FeatureEstimate,
     Health,
@@ -47,7 +48,9 @@ MODELS: dict[str, type[Message]] = {
     m.__name__: m for m in (TactileFrame, JointState, TwistCommand, FeatureEstimate, Health)
 }
 BAG_VERSION = {"kilted": 9, "jazzy": 8}
-RAW_ENCODING = "msgpack"
+# The raw channels' encodings: msgpack as it travelled, or a tactile frame packed without loss
+# (shared/frame_codec.py), which the reader unpacks to the msgpack that travelled.
+RAW_ENCODINGS = ("msgpack", FRAME_ENCODING)
 
 
 @dataclass
@@ -100,7 +103,7 @@ def export_ros2(
         for message in reader.messages():
             model = MODELS.get(message.schema_name)
             channel = reader.channels.get(message.channel_id)
-            if model is None or channel is None or channel.message_encoding != RAW_ENCODING:
+            if model is None or channel is None or channel.message_encoding not in RAW_ENCODINGS:
                 continue
             robot = _robot_of(message.topic)
             if robot is None:
@@ -134,6 +137,7 @@ def export_ros2(
                     )
                 writer.write(connection, message.log_time, types.serialize(ros_message, spec.ros_type))
                 result.written[wire.resolve(spec.name, result.namespace)] += 1
+        result.undecodable += reader.undecodable  # packed frames that did not unpack
         if writer is None:
             raise RecordingError(
                 f"{source}: no message of a ROS 2 topic (frames, joint states, twists, estimates)"
