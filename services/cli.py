@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "services.supervisor",
     "services.service",
     "services.router",
+    "services.access",
     "services.tools.status",
     "services.tools.run",
     "services.tools.tune",

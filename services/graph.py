@@ -235,6 +235,9 @@ def node_class(name: str) -> type[Node]:
 
 def _prepare(data: dict[str, Any], base: Path) -> None:
     """Paths in the graph file are relative to the file."""
+    from services.access import resolve_bus_paths
+
+    resolve_bus_paths(data, base)
     sim = data.get("simulation")
     if isinstance(sim, dict) and isinstance(sim.get("scenario"), str):
         candidate = Path(sim["scenario"]).expanduser()

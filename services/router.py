@@ -5,7 +5,10 @@ There is no zenohd on PyPI, but a zenoh-python session in router mode is one: it
 SIGINT or SIGTERM, then closes and exits 0 within a second.
 
 ``vbt router [--config GRAPH] [--listen ENDPOINT ...]``; without ``--config`` the bus is
-:class:`BusConfig`'s defaults (``tcp/127.0.0.1:7447``). Also runnable as ``python -m services.router``.
+:class:`BusConfig`'s defaults (``tcp/127.0.0.1:7447``, no access control). With a graph whose bus
+has ``access_control`` it enforces the graph's rules (:func:`services.access.router_acl`) and
+admits only the users of its credentials file (or, with ``[bus.tls]``, of its CA's certificates).
+Also runnable as ``python -m services.router``.
 """
 
 from __future__ import annotations
@@ -16,20 +19,28 @@ import sys
 import threading
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
+from services.access import router_acl
 from shared.bus import SIGNAL_POLL_S, BusError, describe_session, exit_watchdog, log, open_session
 from shared.pipeline.config import BusConfig
+
+if TYPE_CHECKING:
+    from services.graph import GraphConfig
 
 
 def load_bus(path: Path) -> BusConfig:
     """The bus of a graph file (TOML, or the JSON `vbt up` writes); ValueError naming the file,
     the line and the field."""
-    from services.graph import load_graph
-
     return load_graph(path).bus
+
+
+def load_graph(path: Path) -> GraphConfig:
+    from services.graph import load_graph as load
+
+    return load(path)
 
 
 def with_listen(bus: BusConfig, listen: list[str] | None) -> BusConfig:
@@ -39,8 +50,9 @@ def with_listen(bus: BusConfig, listen: list[str] | None) -> BusConfig:
     return BusConfig.model_validate({**bus.model_dump(), "router_listen": listen})
 
 
-def main(bus: BusConfig, listen: list[str] | None = None) -> None:
-    """Route until SIGINT or SIGTERM (from the main thread). BusError if it cannot listen."""
+def main(bus: BusConfig, listen: list[str] | None = None, acl: dict[str, Any] | None = None) -> None:
+    """Route until SIGINT or SIGTERM (from the main thread). BusError if it cannot listen.
+    ``acl``: the access-control config it enforces (needed with ``bus.access_control``)."""
     bus = with_listen(bus, listen)
     stop = threading.Event()
 
@@ -51,8 +63,9 @@ def main(bus: BusConfig, listen: list[str] | None = None) -> None:
 
     previous: dict[int, Any] = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with open_session(bus, "router"):
-            log(f"{describe_session(bus, 'router')}")
+        with open_session(bus, "router", acl=acl):
+            rules = "access control on (default deny)" if bus.access_control else "access control OFF"
+            log(f"{describe_session(bus, 'router')}, {rules}")
             # In slices: a signal the kernel hands to one of Zenoh's threads sets Python's flag
             # but wakes no untimed wait, and the handler runs only when this thread wakes.
             while not stop.wait(SIGNAL_POLL_S):
@@ -69,7 +82,12 @@ def cmd_router(args: argparse.Namespace) -> int:
 
         exit_with_parent(args.parent_pid)
     try:
-        bus = load_bus(Path(args.config)) if args.config else BusConfig()
+        acl = None
+        if args.config:
+            graph = load_graph(Path(args.config))
+            bus, acl = graph.bus, router_acl(graph)
+        else:
+            bus = BusConfig()
         bus = with_listen(bus, args.listen)
     except ValidationError as error:
         print(f"vbt router: --listen: {error.errors()[0]['msg']}", file=sys.stderr)
@@ -78,7 +96,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         print(f"vbt router: {error}", file=sys.stderr)
         return 2
     try:
-        main(bus)
+        main(bus, acl=acl)
     except BusError as error:
         print(f"vbt router: {error}", file=sys.stderr)
         return 1

@@ -35,8 +35,10 @@ from typing import IO, Any
 
 import numpy as np
 
+from services.access import with_run_credentials
 from services.graph import DEFAULT_GRAPH, SERVICES, GraphConfig, load_graph
 from services.sensor import command_line_source
+from shared.access import SUPERVISOR_USER
 from shared.bus import (
     BusError,
     OpenCancelledError,
@@ -318,6 +320,7 @@ class Supervisor:
         self.out.mkdir(parents=True, exist_ok=True)
         earlier = set(self.out.glob("*.mcap"))  # an earlier run's recording is not this run's report
         config = self.out / "graph.json"
+        self.graph = with_run_credentials(self.graph, self.out)  # before graph.json, which names it
         config.write_text(self.graph.to_json())
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -333,7 +336,11 @@ class Supervisor:
                         raise _RouterDownError
             # wake: _on_signal notifies it, so a signal ends the wait for the bus at once.
             with open_session(
-                self.graph.bus, "tool", wake=self._wake, cancelled=lambda: self.stop_signal is not None
+                self.graph.bus,
+                "tool",
+                wake=self._wake,
+                cancelled=lambda: self.stop_signal is not None,
+                user=SUPERVISOR_USER,
             ) as session:
                 # Only the streams it reads (not the frames: 8 MB/s it has no use for).
                 subscribers = [

@@ -38,6 +38,8 @@ from typing import Any, Generic, Literal, TypeVar
 import msgpack
 import zenoh
 
+from shared.bus_security import security_config
+from shared.credentials import CredentialsError
 from shared.messages import (
     MAX_LOG_TEXT,
     Header,
@@ -161,7 +163,9 @@ def _timeout_ms(seconds: float) -> int:
     return -1 if seconds < 0 else round(seconds * 1000)
 
 
-def zenoh_config(bus: BusConfig, role: Role) -> zenoh.Config:
+def zenoh_config(
+    bus: BusConfig, role: Role, *, user: str | None = None, acl: dict[str, Any] | None = None
+) -> zenoh.Config:
     """The Zenoh configuration of a session in ``role``.
 
     - ``router``: router mode, listening on ``bus.router_listen`` (an endpoint in use fails at
@@ -176,6 +180,9 @@ def zenoh_config(bus: BusConfig, role: Role) -> zenoh.Config:
 
     Multicast scouting is off everywhere: sessions meet only where they are told to. The scouting
     delay is 0: without multicast it only made ``open`` wait half a second.
+
+    With ``bus.access_control`` a client authenticates as ``user`` and the router enforces ``acl``
+    (:func:`shared.bus_security.security_config`; CredentialsError when something is missing).
     """
     retry = {
         "period_init_ms": RETRY_PERIOD_INIT_MS,
@@ -200,6 +207,7 @@ def zenoh_config(bus: BusConfig, role: Role) -> zenoh.Config:
         config["listen"] = {"endpoints": listen, "timeout_ms": 0, "exit_on_failure": True}
     else:
         raise ValueError(f"a session's role is 'service', 'router' or 'tool', got {role!r}")
+    config |= security_config(bus, role == "router", user, acl)
     return zenoh.Config.from_json5(json.dumps(config))
 
 
@@ -269,18 +277,27 @@ def open_session(
     *,
     wake: threading.Condition | None = None,
     cancelled: Callable[[], bool] | None = None,
+    user: str | None = None,
+    acl: dict[str, Any] | None = None,
 ) -> Iterator[zenoh.Session]:
     """A Zenoh session for ``role`` (see :func:`zenoh_config`), closed on exit.
 
     Raises :class:`BusError` when the session cannot be opened (no router within the timeout, an
     endpoint in use). While it waits, a signal still interrupts it; with ``wake`` and
     ``cancelled`` another thread can give up the wait too: it notifies ``wake`` once
-    ``cancelled()`` is true, and :class:`OpenCancelledError` is raised.
+    ``cancelled()`` is true, and :class:`OpenCancelledError` is raised. ``user``: who the session
+    authenticates as under access control (a refused login is a BusError); ``acl``: the router's
+    rules.
     """
     try:
-        session = _open_interruptibly(zenoh_config(bus, role), wake, cancelled)
-    except zenoh.ZError as error:
+        config = zenoh_config(bus, role, user=user, acl=acl)
+    except CredentialsError as error:
         raise BusError(f"cannot join the bus as {describe_session(bus, role)}: {error}") from None
+    try:
+        session = _open_interruptibly(config, wake, cancelled)
+    except zenoh.ZError as error:
+        who = f" as user {user!r}" if user and bus.access_control else ""
+        raise BusError(f"cannot join the bus{who} as {describe_session(bus, role)}: {error}") from None
     try:
         yield session
     finally:

@@ -66,6 +66,8 @@ from typing import TYPE_CHECKING, Any
 import msgpack
 import numpy as np
 
+from shared.access import REPLAY_USER
+
 if TYPE_CHECKING:
     import zenoh
 
@@ -386,7 +388,9 @@ def replay_live(
     say(f"joining the bus as a {describe_session(graph.bus, 'tool')}")
     with (
         _Stop(stop) as guard,
-        open_session(graph.bus, "tool", wake=guard.wake, cancelled=guard.event.is_set) as session,
+        open_session(
+            graph.bus, "tool", wake=guard.wake, cancelled=guard.event.is_set, user=REPLAY_USER
+        ) as session,
     ):
         stopped = guard.event
         publishers: dict[str, zenoh.Publisher] = {}

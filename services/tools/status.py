@@ -21,6 +21,7 @@ import sys
 from typing import Any
 
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
+from shared.access import OPERATOR_USER, STATUS_USER
 from shared.bus import BusError, alive_services, open_session, query_all_health, request
 from shared.messages import Health
 
@@ -72,7 +73,7 @@ def _health_json(health: Health | None) -> dict[str, Any] | None:
 def collect_status(graph: GraphConfig, timeout_s: float = 1.0) -> dict[str, Any]:
     """What `vbt status --json` prints (BusError when the bus cannot be joined)."""
     check_router(graph)
-    with open_session(graph.bus, "tool") as session:
+    with open_session(graph.bus, "tool", user=STATUS_USER) as session:
         alive = alive_services(session, graph.robot, timeout_s)
         health = query_all_health(session, graph.robot, timeout_s)
     supervisor = health.pop(SUPERVISOR, None)
@@ -135,7 +136,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
     try:
         graph = _tool_graph(args.config)
         check_router(graph)
-        with open_session(graph.bus, "tool") as session:
+        with open_session(graph.bus, "tool", user=OPERATOR_USER) as session:
             answer = request(session, graph.robot, "controller", "resume", args.timeout)
     except ValueError as error:
         print(f"vbt resume: {error}", file=sys.stderr)

@@ -12,7 +12,7 @@ import math
 import re
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from shared.pipeline.node import check_source
 
@@ -51,6 +51,15 @@ def _endpoints(value: list[str]) -> list[str]:
     return value
 
 
+class TlsConfig(Strict):
+    """Certificates for mTLS, PEM files; ``{user}`` in a path is the session's user (a service's
+    name, an operator tool's user, or ``router``)."""
+
+    root_ca_certificate: str
+    certificate: str = "{user}.pem"
+    private_key: str = "{user}.key"
+
+
 class BusConfig(Strict):
     """How a service joins the bus.
 
@@ -65,6 +74,25 @@ class BusConfig(Strict):
     listen: list[str] = Field(default_factory=list)
     router_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect_timeout_s: float = 30.0
+    # Access control (shared.access): the router loads a default-deny config made from the graph
+    # and every session authenticates. Every shipped graph turns it on.
+    access_control: bool = False
+    # The credentials file (shared.credentials; VBT_CREDENTIALS wins). Empty under `vbt up`: it
+    # makes one per run.
+    credentials: str = ""
+    # mTLS instead of passwords: each session shows its user's certificate (the subject's name is
+    # its common name).
+    tls: TlsConfig | None = None
+
+    @model_validator(mode="after")
+    def _secure(self) -> BusConfig:
+        if self.access_control and self.mode != "client":
+            raise ValueError("access_control needs mode = 'client': a peer would bypass the router's rules")
+        if self.tls is not None:
+            plain = [e for e in (*self.connect, *self.router_listen) if not e.startswith("tls/")]
+            if plain:
+                raise ValueError(f"with [bus.tls] every endpoint is tls/..., got {plain}")
+        return self
 
     @field_validator("connect", "listen", "router_listen")
     @classmethod

@@ -211,7 +211,9 @@ class _Executor:
                         target=self._watch_stop, name=f"{self.service}-stop", daemon=True
                     ).start()
                 log(f"joining the bus as a {describe_session(self.bus, 'service')}")
-                with open_session(self.bus, "service", wake=self.cond, cancelled=self._stop_requested) as s:
+                with open_session(
+                    self.bus, "service", wake=self.cond, cancelled=self._stop_requested, user=self.service
+                ) as s:
                     try:
                         self._serve(s, on_ready)
                     finally:
