@@ -13,6 +13,7 @@ x-vbt: &vbt
     dockerfile: deploy/Dockerfile
   image: vbt-mpc:latest
   init: true  # a real PID 1, so that `docker compose stop` reaches vbt with SIGTERM at once
+  secrets: [vbt_credentials]  # the bus's passwords (config/compose.toml's bus.credentials)
 
 x-service: &service
   <<: *vbt
@@ -92,3 +93,9 @@ services:
     healthcheck:
       test: ["CMD", "vbt", "status", "--config", "config/compose.toml", "--require", "referee"]
       <<: *health
+
+# Access control: each container authenticates to the router with its user's password. Make the
+# file once: vbt credentials create deploy/credentials --config config/compose.toml
+secrets:
+  vbt_credentials:
+    file: ./deploy/credentials
