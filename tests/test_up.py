@@ -39,6 +39,7 @@ import pytest
 from mcap.reader import make_reader
 
 from services.graph import GraphConfig, load_graph
+from shared.access import SUPERVISOR_USER
 from shared.bus import RawSample, open_session, subscribe_robot
 from shared.messages import RefereeStatus, SafetyStatus, TwistCommand, decode
 from shared.safety import SafetyMode
@@ -295,7 +296,8 @@ class Watch:
 @contextlib.contextmanager
 def watching(setup: Setup) -> Iterator[Watch]:
     watch = Watch()
-    with open_session(load_graph(setup.graph).bus, "tool") as session:
+    # The run's graph names the run's credentials; what it watches is the supervisor's to read.
+    with open_session(load_graph(setup.written).bus, "tool", user=SUPERVISOR_USER) as session:
         subscribers = [
             subscribe_robot(session, setup.robot, watch.on_sample, pattern=pattern)
             for pattern in ("referee/status", "controller/safety")
