@@ -12,7 +12,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _drill() -> Any:
-    spec = importlib.util.spec_from_file_location("drill_multihost", ROOT / "benchmarks" / "drill_multihost.py")
+    spec = importlib.util.spec_from_file_location(
+        "drill_multihost", ROOT / "benchmarks" / "drill_multihost.py"
+    )
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
