@@ -38,6 +38,7 @@ import numpy as np
 
 import services  # noqa: F401  (before numpy's BLAS starts threads)
 from services.graph import FEATURE_GRAPH, GraphConfig, load_graph
+from services.tools.provenance import machine_info
 from shared.access import users
 from shared.bus import open_session
 from shared.credentials import ENV_VAR, write_credentials
@@ -287,7 +288,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--long", action="store_true", help="a 15 cm edge instead of 6 cm")
     args = parser.parse_args()
-    print(json.dumps(run(args.long)))
+    print(json.dumps(run(args.long) | {"machine": machine_info()}))
 
 
 if __name__ == "__main__":

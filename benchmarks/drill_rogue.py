@@ -40,6 +40,7 @@ import numpy as np
 import services  # noqa: F401  (before numpy's BLAS starts threads)
 from services.access import router_acl
 from services.graph import FEATURE_GRAPH, GraphConfig, build_node, load_graph
+from services.tools.provenance import machine_info
 from shared.access import users
 from shared.bus import BusError, data_key, open_session, request_key
 from shared.credentials import write_credentials
@@ -281,7 +282,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--long", action="store_true", help="each attack for its full duration")
     args = parser.parse_args()
-    print(json.dumps(run(args.long)))
+    print(json.dumps(run(args.long) | {"machine": machine_info()}))
 
 
 if __name__ == "__main__":
