@@ -57,6 +57,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from services.access import with_run_credentials  # noqa: E402
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph  # noqa: E402
 from services.supervisor import MAIN_STREAM  # noqa: E402
 from shared.bus import (  # noqa: E402
@@ -272,6 +273,7 @@ class Run:
 def run_pipeline(graph: GraphConfig, out: Path, duration_s: float | None) -> Run:
     out.mkdir(parents=True, exist_ok=True)
     config = out / "bench-graph.json"
+    graph = with_run_credentials(graph, out)  # access control: this script reads as the logger
     config.write_text(graph.to_json())
     (out / "summary.json").unlink(missing_ok=True)  # a stale one must not pass for this run's
     argv = [sys.executable, "-m", "services.cli", "up", "--config", str(config), "--out", str(out)]
@@ -321,7 +323,11 @@ def run_pipeline(graph: GraphConfig, out: Path, duration_s: float | None) -> Run
 
     try:
         with open_session(
-            graph.bus, "tool", wake=wake, cancelled=lambda: bool(signalled) or proc.poll() is not None
+            graph.bus,
+            "tool",
+            wake=wake,
+            cancelled=lambda: bool(signalled) or proc.poll() is not None,
+            user="logger",  # it may read every stream, frames included, and command nothing
         ) as session:
             subscribers: list[RawSubscriber] = [
                 subscribe_robot(session, graph.robot, recorder.on_sample, pattern=s) for s in WATCHED
