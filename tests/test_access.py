@@ -362,3 +362,43 @@ def test_drill_rogue_sees_a_forgery_that_gets_through() -> None:
 def test_feature_graph_wiring() -> None:
     wiring = graph_wiring(load_graph(FEATURE_GRAPH))
     assert "controller/twist" in wiring["bridge"].sources and not wiring["bridge"].records_all
+
+
+# --- the sessions' configs ----------------------------------------------------------------------
+
+
+def test_security_config_of_clients_and_router(tmp_path: Path, monkeypatch: Any) -> None:
+    from shared.bus_security import security_config
+
+    monkeypatch.delenv("VBT_CREDENTIALS", raising=False)
+    assert security_config(BusConfig(), router=False, user=None) == {}  # access control off
+    graph = _graph(tmp_path)
+    client = security_config(graph.bus, router=False, user="bridge")
+    usrpwd = client["transport"]["auth"]["usrpwd"]
+    assert usrpwd == {"user": "bridge", "password": password_of(Path(graph.bus.credentials), "bridge")}
+    assert "access_control" not in client
+    router = security_config(graph.bus, router=True, user=None, acl=router_acl(graph))
+    assert router["transport"]["auth"]["usrpwd"] == {"dictionary_file": graph.bus.credentials}
+    assert router["access_control"]["default_permission"] == "deny"
+    with pytest.raises(ValueError, match="names its user"):
+        security_config(graph.bus, router=False, user=None)
+    with pytest.raises(ValueError, match="needs its access-control config"):
+        security_config(graph.bus, router=True, user=None)
+    bare = graph.bus.model_copy(update={"credentials": ""})
+    with pytest.raises(CredentialsError, match="vbt credentials create"):
+        security_config(bare, router=False, user="bridge")
+    monkeypatch.setenv("VBT_CREDENTIALS", graph.bus.credentials)  # the environment names it instead
+    assert (
+        security_config(bare, router=False, user="bridge")["transport"]["auth"]["usrpwd"]["user"] == "bridge"
+    )
+
+
+def test_vbt_router_without_credentials_exits_1_naming_the_fix(
+    tmp_path: Path, monkeypatch: Any, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.delenv("VBT_CREDENTIALS", raising=False)
+    graph = _graph(tmp_path, credentials="")
+    path = tmp_path / "graph.json"
+    path.write_text(graph.to_json())
+    assert vbt(["router", "--config", str(path)]) == 1
+    assert "vbt credentials create" in capsys.readouterr().err
