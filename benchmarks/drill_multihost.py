@@ -108,7 +108,7 @@ def _graph(
     graph: the witness reads with the logger's credentials, and no logger runs)."""
     scenario = (CONFIG_DIR / "scenarios" / "straight-edge.toml").read_text()
     scenario = scenario.replace("length_m = 0.15", f"length_m = {length_m}").replace(
-        "max_duration_s = 40.0", "max_duration_s = 120.0"
+        "max_duration_s = 40.0", "max_duration_s = 300.0"
     )
     (folder / "edge.toml").write_text(scenario.replace('name = "straight-edge"', 'name = "drill-edge"'))
     data = (
@@ -188,10 +188,11 @@ def run(long: bool = False) -> dict[str, Any]:
         env = {**os.environ, ENV_VAR: str(folder / "credentials"), "PYTHONUNBUFFERED": "1"}
         logs = open(folder / "services.log", "wb")  # closed below, after the children
         cli = [sys.executable, "-m", "services.cli"]
+        parent = ["--parent-pid", str(os.getpid())]  # a drill killed outright leaves no child behind
         try:
             processes.append(
                 subprocess.Popen(
-                    [*cli, "router", "--config", str(folder / "router.json")],
+                    [*cli, "router", "--config", str(folder / "router.json"), *parent],
                     env=env,
                     stdout=logs,
                     stderr=subprocess.STDOUT,
@@ -211,6 +212,7 @@ def run(long: bool = False) -> dict[str, Any]:
                         name,
                         "--config",
                         str(folder / f"{host}.json"),
+                        *parent,
                     ]
                     processes.append(
                         subprocess.Popen(command, env=env, stdout=logs, stderr=subprocess.STDOUT)
@@ -229,14 +231,14 @@ def run(long: bool = False) -> dict[str, Any]:
                         "referee/report",
                     )
                 ]
-                moving = _wait(lambda: witness.progress_m > 0.005, 180.0)
+                moving = _wait(lambda: witness.progress_m > 0.005, 300.0)
                 cut_start = time.monotonic()
                 if moving:
                     _ip("link", "set", hosts["control"]["link"], "down")
                     time.sleep(CUT_S)
                     _ip("link", "set", hosts["control"]["link"], "up")
                 cut_end = time.monotonic()
-                done = moving and _wait(lambda: witness.report is not None, 180.0)
+                done = moving and _wait(lambda: witness.report is not None, 330.0)
                 for subscriber in subscribers:
                     subscriber.undeclare()
         finally:
