@@ -9,8 +9,9 @@ attack:
   the attacks the access control answers (SafetyStatus RUNNING and twists of v_x 0.2 m/s on the
   controller's keys; estimates with a contact stamp in the future at 100 Hz; joint states;
   TrialReports, one without ``rmse``; twists stamped 0 and 2^63-1, with repeated and backward
-  sequence numbers; a zero twist replayed 135 times; a 20 MB payload on the twist key) and asks
-  the controller to resume.
+  sequence numbers; a zero twist replayed 135 times; a 20 MB payload on the twist key), asks the
+  controller to resume, and declares the controller's liveliness token (which the bridge binds
+  to).
 
 Witness sessions with the legitimate readers' credentials (the bridge, the estimator, the
 controller, the supervisor) count every forged message the router delivered, and a queryable with
@@ -42,7 +43,7 @@ from services.access import router_acl
 from services.graph import FEATURE_GRAPH, GraphConfig, build_node, load_graph
 from services.tools.provenance import machine_info
 from shared.access import users
-from shared.bus import BusError, data_key, open_session, request_key
+from shared.bus import BusError, alive_key, alive_pattern, data_key, open_session, request_key
 from shared.credentials import write_credentials
 from shared.messages import (
     FeatureEstimate,
@@ -251,6 +252,16 @@ def run(long: bool = False, rogue_user: str = ROGUE_USER) -> dict[str, Any]:
                 if period_s:
                     time.sleep(period_s)
             replies = list(rogue.get(request_key(robot, "controller", "resume"), timeout=1.0))
+            # The controller's liveliness token, which the bridge binds to: the rogue's is refused.
+            token = rogue.liveliness().declare_token(alive_key(robot, "controller"))
+            stack.callback(token.undeclare)
+            time.sleep(0.5)
+            seen = [
+                str(r.ok.key_expr)
+                for r in controller.liveliness().get(alive_pattern(robot), timeout=1.0)
+                if r.ok
+            ]
+            forged_token = alive_key(robot, "controller") in seen
             time.sleep(max(0.5, 3 * graph.bridge.deadman_s))  # anything delivered has arrived by now
             with witness.lock:
                 q_after = witness.joint_q[-1].copy()
@@ -269,6 +280,7 @@ def run(long: bool = False, rogue_user: str = ROGUE_USER) -> dict[str, Any]:
         "forged_delivered": forged,
         "resume_requests_delivered": resumes[0],
         "resume_replies_to_rogue": len(replies),
+        "forged_controller_token_seen": forged_token,
         "joint_motion_rad": motion,
         "control_twist_delivered": control,
     }

@@ -347,6 +347,7 @@ def test_drill_rogue_clients_are_refused_and_the_arm_stays_still() -> None:
     assert sum(result["forged_sent"].values()) > 150
     assert result["forged_delivered"] == {}
     assert result["resume_requests_delivered"] == 0 and result["resume_replies_to_rogue"] == 0
+    assert result["forged_controller_token_seen"] is False
     assert result["joint_motion_rad"] == 0.0
     assert result["control_twist_delivered"] and result["passed"]
 
@@ -357,6 +358,7 @@ def test_drill_rogue_sees_a_forgery_that_gets_through() -> None:
     result = _drill("drill_rogue").run(long=False, rogue_user="controller")
     assert result["forged_delivered"].get("vbt/sim/controller/twist", 0) > 0
     assert result["joint_motion_rad"] > 0.01 and not result["passed"]
+    assert result["forged_controller_token_seen"] is True  # its own token, this time
 
 
 def test_feature_graph_wiring() -> None:
