@@ -44,7 +44,6 @@ from shared.bus import open_session
 from shared.credentials import ENV_VAR, write_credentials
 from shared.messages import AppliedTwist, RefereeStatus, SafetyStatus, TrialReport, decode
 from shared.safety import SafetyMode
-from vbt_config import CONFIG_DIR
 
 HOSTS = {"arm": ("bridge", "features"), "control": ("estimator", "controller", "referee")}
 CUT_S = 2.0
@@ -106,16 +105,20 @@ def _graph(
 ) -> GraphConfig:
     """The drill's graph connecting to ``connect``; ``witness``: with the logger too (the router's
     graph: the witness reads with the logger's credentials, and no logger runs)."""
-    scenario = (CONFIG_DIR / "scenarios" / "straight-edge.toml").read_text()
-    scenario = scenario.replace("length_m = 0.15", f"length_m = {length_m}").replace(
-        "max_duration_s = 40.0", "max_duration_s = 300.0"
+    # A straight edge started on it (no initial feature error): a run of seconds at 1 cm/s.
+    (folder / "edge.toml").write_text(
+        'name = "drill-edge"\n'
+        'description = "a short straight edge"\n'
+        "vmax_mps = 0.01\n"
+        "max_duration_s = 300.0\n"
+        "trials = 1\n"
+        "[object]\n"
+        'kind = "straight"\n'
+        f"length_m = {length_m}\n"
+        "[start]\n"
+        "arc_m = [0.01, 0.01]\n"
     )
-    (folder / "edge.toml").write_text(scenario.replace('name = "straight-edge"', 'name = "drill-edge"'))
-    data = (
-        load_graph(FEATURE_GRAPH)
-        .with_changes(scenario=str(folder / "edge.toml"), vmax_mps=0.01)
-        .model_dump(mode="json")
-    )
+    data = load_graph(FEATURE_GRAPH).with_changes(scenario=str(folder / "edge.toml")).model_dump(mode="json")
     data["robot"] = f"drill-{os.getpid()}"
     if witness:
         data["nodes"] = [*data["nodes"], WITNESS_USER]
