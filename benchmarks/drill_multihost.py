@@ -7,8 +7,8 @@ file, passwords). The feature-level graph follows a straight edge. Once the arm 
 host's link goes down for 2 s and comes back.
 
 What it shows: the run completes (the referee's report); during the cut the bridge's deadman stops
-the arm (its applied twists, which still reach the router from the arm host, are zero from one
-deadman period after the cut to its end); the controller reports a safety stop after the cut, and
+the arm (its joint states, which still reach the router from the arm host, show no motion from
+one deadman period after the cut to its end); the controller reports a safety stop after the cut, and
 the run then resumes by itself (``resume = "auto"`` in this graph) and moves again.
 
 ``run(long)``: the short variant follows 6 cm, the long one 15 cm. Needs root and ``ip netns``
@@ -42,7 +42,7 @@ from services.tools.provenance import machine_info
 from shared.access import users
 from shared.bus import open_session
 from shared.credentials import ENV_VAR, write_credentials
-from shared.messages import AppliedTwist, RefereeStatus, SafetyStatus, TrialReport, decode
+from shared.messages import JointState, RefereeStatus, SafetyStatus, TrialReport, decode
 from shared.safety import SafetyMode
 
 HOSTS = {"arm": ("bridge", "features"), "control": ("estimator", "controller", "referee")}
@@ -139,7 +139,7 @@ class _Witness:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.safety: list[tuple[float, SafetyMode, str]] = []
-        self.applied: list[tuple[float, float]] = []  # (arrival, largest |twist| component)
+        self.joint_speed: list[tuple[float, float]] = []  # (arrival, largest |q_dot| [rad/s])
         self.progress_m = 0.0
         self.report: TrialReport | None = None
 
@@ -149,8 +149,8 @@ class _Witness:
             if key.endswith("/controller/safety"):
                 s = decode(SafetyStatus, payload)
                 self.safety.append((now, s.mode, s.reason.value if s.reason else ""))
-            elif key.endswith("/bridge/applied_twist"):
-                self.applied.append((now, float(np.max(np.abs(decode(AppliedTwist, payload).twist)))))
+            elif key.endswith("/bridge/joint_state"):
+                self.joint_speed.append((now, float(np.max(np.abs(decode(JointState, payload).q_dot)))))
             elif key.endswith("/referee/status"):
                 self.progress_m = decode(RefereeStatus, payload).progress_m
             elif key.endswith("/referee/report"):
@@ -260,7 +260,7 @@ def run(long: bool = False) -> dict[str, Any]:
                 print(tail, file=sys.stderr)  # what the children said, beside the traceback
     deadman_s = root.bridge.deadman_s
     with witness.lock:
-        during = [m for t, m in witness.applied if cut_start + deadman_s + 0.05 <= t <= cut_end]
+        during = [m for t, m in witness.joint_speed if cut_start + deadman_s + 0.05 <= t <= cut_end]
         stops = [(t, r) for t, mode, r in witness.safety if mode is SafetyMode.STOPPED and t >= cut_start]
         first_stop = stops[0][0] if stops else None
         resumed = first_stop is not None and any(
@@ -274,11 +274,15 @@ def run(long: bool = False) -> dict[str, Any]:
         "hosts": {h: list(n) for h, n in HOSTS.items()},
         "moving_before_cut": moving,
         "cut_s": round(cut_end - cut_start, 3),
-        "applied_during_cut": len(during),
-        "max_abs_applied_during_cut": max(during, default=None),
+        "joint_states_during_cut": len(during),
+        "max_joint_speed_during_cut_rad_s": max(during, default=None),
         "safety_stop_after_cut": [r for _, r in stops[:3]],
         "resumed_after_stop": resumed,
+        "joint_states_after_cut": sum(1 for t, _ in witness.joint_speed if t > cut_end),
+        "last_safety": witness.safety[-1][1:] if witness.safety else None,
+        "progress_m": round(witness.progress_m, 4),
         "end_reason": None if report is None else report.end_reason,
+        "duration_s": None if report is None else report.metrics.get("duration_s"),
         "completed": completed,
     }
     result["passed"] = bool(

@@ -28,8 +28,8 @@ def test_a_link_cut_between_hosts_stops_the_arm_and_the_run_resumes_and_complete
         pytest.skip(f"network namespaces cannot be made here: {reason}")
     result = drill.run(long=False)
     assert result["moving_before_cut"], result.get("log_tail")
-    # From one deadman period after the cut to its end the bridge applies only zero twists.
-    assert result["applied_during_cut"] > 0 and result["max_abs_applied_during_cut"] == 0.0, result
+    # From one deadman period after the cut to its end the arm's joints stand still.
+    assert result["joint_states_during_cut"] > 0 and result["max_joint_speed_during_cut_rad_s"] == 0.0, result
     assert result["safety_stop_after_cut"] and result["resumed_after_stop"], result
     assert result["completed"], result
     assert result["passed"]
