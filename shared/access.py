@@ -5,8 +5,8 @@ default is deny; each subject is one user, a service of the graph or an operator
 allowed exactly:
 
 - a service: to put on and answer queries under its own keys ``vbt/<robot>/<service>/**`` (its
-  streams, its log lines, its health and request queryables), to declare its liveliness token
-  ``vbt/<robot>/alive/<service>`` and watch the others' tokens, and to subscribe to (and be sent)
+  streams, its log lines, its health and request queryables), to declare its liveliness tokens
+  ``vbt/<robot>/alive/<service>[/**]`` and watch the others' tokens, and to subscribe to (and be sent)
   what the graph wires to it; a recorder (the logger) is sent every key of the robot;
 - ``supervisor`` (`vbt up`): the streams it watches, every service's health, the referee's
   metrics request, its own health queryable;
@@ -75,7 +75,9 @@ def grants_for(robot: str, wiring: Mapping[str, ServiceWiring]) -> dict[str, Gra
     p = _prefix(robot)
     grants: dict[str, Grants] = {}
     for service, wired in wiring.items():
-        g = Grants(put={f"{p}/{service}/**"}, answer={f"{p}/{service}/**"}, token={f"{p}/alive/{service}"})
+        g = Grants(put={f"{p}/{service}/**"}, answer={f"{p}/{service}/**"})
+        # Its readiness token and the one naming its session (``.../alive/<service>/<zid>/<epoch>``).
+        g.token = {f"{p}/alive/{service}", f"{p}/alive/{service}/**"}
         g.receive |= {f"{p}/{source}" for source in wired.sources}
         if wired.records_all:
             g.receive.add(f"{p}/**")
@@ -111,7 +113,7 @@ def acl_config(
 ) -> dict[str, Any]:
     """The router's ``access_control`` config for the graph: default deny, one subject per user
     (named by ``subject_kind``), one policy each."""
-    alive = {f"{_prefix(robot)}/alive/*"}
+    alive = {f"{_prefix(robot)}/alive/**"}
     health_all = f"{_prefix(robot)}/*/health"
     rules: list[dict] = []
     subjects: list[dict] = []
