@@ -17,7 +17,8 @@ Witness sessions with the legitimate readers' credentials (the bridge, the estim
 controller, the supervisor) count every forged message the router delivered, and a queryable with
 the controller's credentials counts the resume requests that reached it. The arm's joint states
 before and after must be equal. Last, the controller's own credentials put one twist, which the
-bridge's witness must receive: the drill can fail.
+bridge's witness must receive: the drill can fail. (With the controller's credentials the forgeries
+do reach the bridge, which then refuses them by its own checks: no live session of the controller.)
 
 ``run(long)``: the short variant sends each stream for 0.2 s, the long one for 2 s (the attacks'
 own durations). ``python benchmarks/drill_rogue.py [--long]`` prints one line of JSON.

@@ -353,11 +353,12 @@ def test_drill_rogue_clients_are_refused_and_the_arm_stays_still() -> None:
 
 
 def test_drill_rogue_sees_a_forgery_that_gets_through() -> None:
-    """With the controller's own credentials the forged twists reach the bridge and the arm moves:
-    what the drill measures is real."""
+    """With the controller's own credentials the router delivers the forged twists to the bridge's
+    user (the witnesses see them: what the drill measures is real); the bridge's own checks, the
+    next layer, still keep the arm from obeying a session it has not bound to."""
     result = _drill("drill_rogue").run(long=False, rogue_user="controller")
     assert result["forged_delivered"].get("vbt/sim/controller/twist", 0) > 0
-    assert result["joint_motion_rad"] > 0.01 and not result["passed"]
+    assert not result["passed"]
     assert result["forged_controller_token_seen"] is True  # its own token, this time
 
 
