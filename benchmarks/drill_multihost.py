@@ -101,16 +101,22 @@ def _free_port() -> int:
 
 
 def _graph(
-    folder: Path, endpoints: list[str], connect: str, length_m: float, witness: bool = False
+    folder: Path,
+    endpoints: list[str],
+    connect: str,
+    length_m: float,
+    witness: bool = False,
+    access_control: bool = True,
 ) -> GraphConfig:
     """The drill's graph connecting to ``connect``; ``witness``: with the logger too (the router's
     graph: the witness reads with the logger's credentials, and no logger runs)."""
+    max_duration_s = 60.0 + 2000.0 * length_m  # twice the nominal time and a minute more
     # A straight edge started on it (no initial feature error): a run of seconds at 1 cm/s.
     (folder / "edge.toml").write_text(
         'name = "drill-edge"\n'
         'description = "a short straight edge"\n'
         "vmax_mps = 0.01\n"
-        "max_duration_s = 300.0\n"
+        f"max_duration_s = {max_duration_s}\n"
         "trials = 1\n"
         "[object]\n"
         'kind = "straight"\n'
@@ -125,7 +131,7 @@ def _graph(
     data["bus"] |= {
         "connect": [connect],
         "router_listen": endpoints,
-        "access_control": True,
+        "access_control": access_control,
         "credentials": str(folder / "credentials"),
         "connect_timeout_s": 30.0,
     }
@@ -139,7 +145,9 @@ class _Witness:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.safety: list[tuple[float, SafetyMode, str]] = []
-        self.joint_speed: list[tuple[float, float]] = []  # (arrival, largest |q_dot| [rad/s])
+        # (the bridge's stamp [ns, wall clock], largest |q_dot| [rad/s]): by stamp, since what the
+        # arm host sends during the cut may reach the router only once the link is back.
+        self.joint_speed: list[tuple[int, float]] = []
         self.progress_m = 0.0
         self.report: TrialReport | None = None
 
@@ -150,7 +158,8 @@ class _Witness:
                 s = decode(SafetyStatus, payload)
                 self.safety.append((now, s.mode, s.reason.value if s.reason else ""))
             elif key.endswith("/bridge/joint_state"):
-                self.joint_speed.append((now, float(np.max(np.abs(decode(JointState, payload).q_dot)))))
+                joints = decode(JointState, payload)
+                self.joint_speed.append((joints.header.stamp_ns, float(np.max(np.abs(joints.q_dot)))))
             elif key.endswith("/referee/status"):
                 self.progress_m = decode(RefereeStatus, payload).progress_m
             elif key.endswith("/referee/report"):
@@ -174,7 +183,9 @@ def _wait(predicate: Any, timeout_s: float) -> bool:
     return bool(predicate())
 
 
-def run(long: bool = False) -> dict[str, Any]:
+def run(long: bool = False, access_control: bool = True) -> dict[str, Any]:
+    """The drill (see the module docstring); ``access_control=False``: the same without it, for
+    comparison."""
     reason = unavailable()
     if reason is not None:
         return {"drill": "multihost", "long": long, "skipped": reason}
@@ -185,7 +196,7 @@ def run(long: bool = False) -> dict[str, Any]:
         folder = Path(tmp)
         endpoints = [f"tcp/{h['router_ip']}:{port}" for h in hosts.values()]
         length_m = 0.15 if long else 0.06
-        root = _graph(folder, endpoints, endpoints[0], length_m, witness=True)
+        root = _graph(folder, endpoints, endpoints[0], length_m, True, access_control)
         write_credentials(folder / "credentials", users(root.nodes), overwrite=True)
         (folder / "router.json").write_text(root.to_json())
         env = {**os.environ, ENV_VAR: str(folder / "credentials"), "PYTHONUNBUFFERED": "1"}
@@ -202,7 +213,14 @@ def run(long: bool = False) -> dict[str, Any]:
                 )
             )
             for host, names in HOSTS.items():
-                graph = _graph(folder, endpoints, f"tcp/{hosts[host]['router_ip']}:{port}", length_m)
+                graph = _graph(
+                    folder,
+                    endpoints,
+                    f"tcp/{hosts[host]['router_ip']}:{port}",
+                    length_m,
+                    False,
+                    access_control,
+                )
                 (folder / f"{host}.json").write_text(graph.to_json())
                 for name in names:
                     command = [
@@ -235,12 +253,12 @@ def run(long: bool = False) -> dict[str, Any]:
                     )
                 ]
                 moving = _wait(lambda: witness.progress_m > 0.005, 300.0)
-                cut_start = time.monotonic()
+                cut_start, cut_start_ns = time.monotonic(), time.time_ns()
                 if moving:
                     _ip("link", "set", hosts["control"]["link"], "down")
                     time.sleep(CUT_S)
                     _ip("link", "set", hosts["control"]["link"], "up")
-                cut_end = time.monotonic()
+                cut_end, cut_end_ns = time.monotonic(), time.time_ns()
                 done = moving and _wait(lambda: witness.report is not None, 330.0)
                 for subscriber in subscribers:
                     subscriber.undeclare()
@@ -260,7 +278,8 @@ def run(long: bool = False) -> dict[str, Any]:
                 print(tail, file=sys.stderr)  # what the children said, beside the traceback
     deadman_s = root.bridge.deadman_s
     with witness.lock:
-        during = [m for t, m in witness.joint_speed if cut_start + deadman_s + 0.05 <= t <= cut_end]
+        still_from_ns = cut_start_ns + round((deadman_s + 0.05) * 1e9)
+        during = [m for t, m in witness.joint_speed if still_from_ns <= t <= cut_end_ns]
         stops = [(t, r) for t, mode, r in witness.safety if mode is SafetyMode.STOPPED and t >= cut_start]
         first_stop = stops[0][0] if stops else None
         resumed = first_stop is not None and any(
@@ -271,6 +290,7 @@ def run(long: bool = False) -> dict[str, Any]:
     result: dict[str, Any] = {
         "drill": "multihost",
         "long": long,
+        "access_control": access_control,
         "hosts": {h: list(n) for h, n in HOSTS.items()},
         "moving_before_cut": moving,
         "cut_s": round(cut_end - cut_start, 3),
@@ -278,7 +298,7 @@ def run(long: bool = False) -> dict[str, Any]:
         "max_joint_speed_during_cut_rad_s": max(during, default=None),
         "safety_stop_after_cut": [r for _, r in stops[:3]],
         "resumed_after_stop": resumed,
-        "joint_states_after_cut": sum(1 for t, _ in witness.joint_speed if t > cut_end),
+        "joint_states_after_cut": sum(1 for t, _ in witness.joint_speed if t > cut_end_ns),
         "last_safety": witness.safety[-1][1:] if witness.safety else None,
         "progress_m": round(witness.progress_m, 4),
         "end_reason": None if report is None else report.end_reason,
