@@ -176,7 +176,8 @@ def run(
         try:
             if up.wait_for("every service is up", timeout_s=300.0) is None:
                 why = "the pipeline did not come up"
-            with open_session(up.tool_graph.bus, "tool") as session:
+            # As the logger: it may read every stream, and command nothing.
+            with open_session(up.tool_graph.bus, "tool", user="logger") as session:
                 subscribers = [
                     subscribe_robot(session, graph.robot, watch.on_sample, pattern=p)
                     for p in ("bridge/applied_twist", "controller/twist")

@@ -51,6 +51,12 @@ def pipeline_graph(
     data["bus"]["connect"] = [endpoint]
     data["bus"]["router_listen"] = [endpoint]
     data["robot"] = f"drill-{uuid.uuid4().hex[:10]}"
+    if data["bus"].get("access_control"):  # one credentials file for vbt up and the drill's own sessions
+        from shared.access import users
+        from shared.credentials import write_credentials
+
+        path = write_credentials(out / "credentials", users(data["nodes"]), overwrite=True)
+        data["bus"]["credentials"] = str(path.resolve())
     for section, values in (changes or {}).items():
         data[section].update(values)
     graph = GraphConfig.model_validate(data)
