@@ -1,10 +1,10 @@
 """Drill (e), multi-host: the services on two hosts (network namespaces) with the router between them.
 
-Two network namespaces stand for two hosts: ``arm`` runs the bridge and the simulated features (the
-arm's computer), ``control`` runs the estimator, the controller and the referee. Each reaches the
-router, in the root namespace, over its own veth link; access control is on (a fresh credentials
-file, passwords). The feature-level graph follows a straight edge. Once the arm moves, the control
-host's link goes down for 2 s and comes back.
+Two network namespaces stand for two hosts: ``arm`` runs the bridge, the simulated features and the
+referee (the arm's computer and the simulated world), ``control`` the estimator and the
+controller. Each reaches the router, in the root namespace, over its own veth link; access
+control is on (a fresh credentials file, passwords). The feature-level graph follows a straight
+edge. Once the arm moves, the control host's link goes down for 2 s and comes back.
 
 What it shows: the run completes (the referee's report); during the cut the bridge's deadman stops
 the arm (its joint states, which still reach the router from the arm host, show no motion from
@@ -45,7 +45,9 @@ from shared.credentials import ENV_VAR, write_credentials
 from shared.messages import JointState, RefereeStatus, SafetyStatus, TrialReport, decode
 from shared.safety import SafetyMode
 
-HOSTS = {"arm": ("bridge", "features"), "control": ("estimator", "controller", "referee")}
+# The referee (simulation only) is the world: it sits with the arm, so that it keeps judging
+# contact from the arm's joint states while the control host is cut off.
+HOSTS = {"arm": ("bridge", "features", "referee"), "control": ("estimator", "controller")}
 CUT_S = 2.0
 WITNESS_USER = "logger"  # it may read every key of the robot, and put nothing that moves the arm
 
@@ -150,10 +152,12 @@ class _Witness:
         self.joint_speed: list[tuple[int, float]] = []
         self.progress_m = 0.0
         self.report: TrialReport | None = None
+        self.keys: dict[str, int] = {}  # messages seen per key
 
     def on_sample(self, sample: Any) -> None:
         key, payload, now = str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()
         with self.lock, contextlib.suppress(ValueError):
+            self.keys[key] = self.keys.get(key, 0) + 1
             if key.endswith("/controller/safety"):
                 s = decode(SafetyStatus, payload)
                 self.safety.append((now, s.mode, s.reason.value if s.reason else ""))
@@ -247,7 +251,7 @@ def run(long: bool = False, access_control: bool = True) -> dict[str, Any]:
                     session.declare_subscriber(f"vbt/{root.robot}/{key}", witness.on_sample)
                     for key in (
                         "controller/safety",
-                        "bridge/applied_twist",
+                        "bridge/joint_state",
                         "referee/status",
                         "referee/report",
                     )
@@ -299,6 +303,8 @@ def run(long: bool = False, access_control: bool = True) -> dict[str, Any]:
         "safety_stop_after_cut": [r for _, r in stops[:3]],
         "resumed_after_stop": resumed,
         "joint_states_after_cut": sum(1 for t, _ in witness.joint_speed if t > cut_end_ns),
+        "joint_states_seen": len(witness.joint_speed),
+        "seen": witness.keys,
         "last_safety": witness.safety[-1][1:] if witness.safety else None,
         "progress_m": round(witness.progress_m, 4),
         "end_reason": None if report is None else report.end_reason,

@@ -21,11 +21,6 @@ def _drill() -> Any:
     return module
 
 
-@pytest.mark.xfail(
-    reason="known defect: after the 2 s cut no message of the arm host reaches anyone through the router "
-    "any more (with or without access control), so the controller stays stopped on stale measurements",
-    strict=False,
-)
 def test_a_link_cut_between_hosts_stops_the_arm_and_the_run_resumes_and_completes() -> None:
     drill = _drill()
     reason = drill.unavailable()
