@@ -73,6 +73,9 @@ class SimulationConfig(Strict):
 class GraphConfig(Strict):
     robot: str = "sim"
     nodes: list[str]
+    # Each service (and `vbt router`) ends by itself once the referee reports (docker compose's
+    # graph; `vbt up` ends its services itself): services/run_end.py.
+    end_with_referee: bool = False
     # Lets settings past the sane limits of services/safety_limits.py through (reported in the
     # log and the summary); never on a real robot.
     unsafe_override: bool = False

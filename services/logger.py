@@ -1,6 +1,7 @@
 """logger: records every stream of the robot to MCAP, one channel per key.
 
-Each message is written as it travelled (msgpack bytes), on the channel of its key
+Each message is written as it travelled (msgpack bytes; a tactile frame packed without loss, by
+default: services/frame_recording.py), on the channel of its key
 (``vbt/<robot>/<service>/<stream>``), with the JSON Schema of its message model; ``log_time`` is
 when the logger received it, ``publish_time`` its capture stamp, ``sequence`` its header's (modulo
 2**32, MCAP's width). The file's metadata hold the graph, the scenario, the package version and the
@@ -17,7 +18,8 @@ section, counted uncompressed; a larger message gets a file of its own) or span 
 time; each file is complete in itself: the metadata again, every channel and schema again.
 
 Views (``views``, on by default): beside the raw channels, the Foxglove app's view of the same
-messages, which it opens with no extension (``shared/foxglove_views.py``): ``/<service>/<stream>``
+messages, which it opens with no extension (``shared/foxglove_views.py``; the frames' views at most
+``frame_views_hz``, one every 5 s by default: services/frame_recording.py): ``/<service>/<stream>``
 as JSON with a JSON Schema (measurements, estimates, twists, applied twists, safety states, joint
 states, health, the referee's status and report), the tactile frames as ``foxglove.RawImage``
 (``/sensor/frame/rgb``, ``/sensor/frame/depth``), the sensor pose as ``foxglove.FrameTransforms``
@@ -50,6 +52,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import os
 import subprocess
 import sys
 import time
@@ -63,6 +66,7 @@ import lz4.frame
 import numpy as np
 from pydantic import Field, model_validator
 
+from services.frame_recording import FramePolicy, FrameStorage
 from shared.foxglove_views import ViewChannel, ViewMessage, Views
 from shared.mcap_writer import LeanMcapWriter
 from shared.messages import LogLine, Message, MessageError, ServiceState, TactileFrame
@@ -106,6 +110,12 @@ class LoggerConfig(NodeConfig):
     views: bool = True  # Foxglove's view channels beside the raw ones (false: raw only)
     foxglove_port: int | None = Field(None, ge=0, le=65535)  # serve the views live (0: a free port)
     foxglove_host: str = "127.0.0.1"  # "0.0.0.0" for a Foxglove app on another machine
+    # Tactile frames (services/frame_recording.py): packed without loss, or as they travelled; at
+    # most frames_hz of them (a large value: all; the default keeps a recording under 2 MB per
+    # second of run); their Foxglove views at most frame_views_hz (0: none).
+    frames: FrameStorage = "png"
+    frames_hz: float | None = Field(7.5, gt=0.0)  # every second frame of a 15 Hz sensor
+    frame_views_hz: float | None = Field(0.2, ge=0.0)
     # Load shedding (shared/pipeline/shedding.py): a frame that waited longer than this to be
     # recorded gets no views (its raw message is recorded) until the wait is under resume_views_below_s.
     shed_views_after_s: float | None = Field(0.3, gt=0.0)  # None: never shed
@@ -185,6 +195,7 @@ class LoggerNode(Node):
         self._view_channels: dict[str, int] = {}  # topic -> id, in the current file
         self._streams: dict[str, _Stream] = {}  # every stream seen, in order (for the next file)
         self._views = Views(contour)
+        self._frames = FramePolicy(config.frames, config.frames_hz, config.frame_views_hz)
         self._live: _LiveView | None = None
         self._live_scene_ns: int | None = None  # when the live view last sent the contour
         self._next_n = 0  # the file number to try next
@@ -291,7 +302,9 @@ class LoggerNode(Node):
             if known is None:
                 known = self._streams[stream] = _Stream(f"vbt/{self.robot}/{stream}", self._model(stream))
             channel = self._channels[stream] = self._writer.register_channel(
-                topic=known.topic, message_encoding=MESSAGE_ENCODING, schema_id=self._schema(known.model)
+                topic=known.topic,
+                message_encoding=self._frames.encoding(known.model, MESSAGE_ENCODING),
+                schema_id=self._schema(known.model),
             )
             self._chunk_bytes += CHANNEL_RECORD_BYTES + len(known.topic)  # they go in the open chunk
         return channel
@@ -411,8 +424,18 @@ class LoggerNode(Node):
         log_time_ns = min(max(log_time_ns, 0), MAX_U64)
         if not 0 <= publish_time_ns <= MAX_U64:
             publish_time_ns = log_time_ns
-        shed = self._model(stream) is TactileFrame and self._shed(log_time_ns)
-        views = [] if shed else self._make_views(stream, payload, publish_time_ns, seq)
+        model = self._model(stream)
+        shed = model is TactileFrame and self._shed(log_time_ns)
+        # A frame's views are made only where they go (live, or into the file when due), and not
+        # at all while the logger sheds load.
+        file_views = (
+            not shed
+            and self.config.views
+            and self._frames.kept(model, log_time_ns)  # a frame not recorded has no view in the file
+            and self._frames.views_due(model, log_time_ns)
+        )
+        made = not shed and (file_views or self._live is not None or not self._frames.is_frame(model))
+        views = self._make_views(stream, payload, publish_time_ns, seq) if made else []
         if self._live is not None:
             self._send_live(views, log_time_ns)  # before the file: a full disk does not stop it
         if self._writer is None:
@@ -422,7 +445,11 @@ class LoggerNode(Node):
                 self.unwritten += 1
                 return
             self._reopen(log_time_ns)
-        if not self.config.views:
+        stored = self._frames.store(model, payload, log_time_ns)
+        if stored is None:
+            return  # a frame beyond frames_hz (counted)
+        payload = stored
+        if not file_views:
             views = []
         record_bytes = (
             MESSAGE_RECORD_BYTES + len(payload) + sum(MESSAGE_RECORD_BYTES + len(v.data) for v in views)
@@ -497,6 +524,12 @@ class LoggerNode(Node):
             "views": self.config.views,
             "view_messages": self.view_messages,
             "view_failures": self.view_failures,
+            "frames_skipped": self._frames.skipped,
+            "frames_stored_share": (
+                round(self._frames.stored_bytes / self._frames.raw_bytes, 4)
+                if self._frames.raw_bytes
+                else None
+            ),
             "live_port": self.live_port,
             "live_sent": 0 if self._live is None else self._live.sent,
             "live_failures": self.live_failures,
@@ -507,8 +540,14 @@ class LoggerNode(Node):
         }
 
 
+GIT_COMMIT_ENV = "VBT_GIT_COMMIT"  # set where there is no checkout (the image: a build argument)
+
+
 def git_commit() -> str:
-    """The commit of the checkout this runs from, or "unknown" (an installed copy has none)."""
+    """$VBT_GIT_COMMIT if set, else the commit of the checkout this runs from, else "unknown"."""
+    explicit = os.environ.get(GIT_COMMIT_ENV, "").strip()
+    if explicit and explicit != "unknown":
+        return explicit
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"],

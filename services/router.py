@@ -17,6 +17,7 @@ import argparse
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
@@ -26,6 +27,7 @@ from pydantic import ValidationError
 from services.access import router_acl
 from shared.bus import SIGNAL_POLL_S, BusError, describe_session, exit_watchdog, log, open_session
 from shared.pipeline.config import BusConfig
+from shared.pipeline.heartbeat import Heartbeat
 
 if TYPE_CHECKING:
     from services.graph import GraphConfig
@@ -50,9 +52,16 @@ def with_listen(bus: BusConfig, listen: list[str] | None) -> BusConfig:
     return BusConfig.model_validate({**bus.model_dump(), "router_listen": listen})
 
 
-def main(bus: BusConfig, listen: list[str] | None = None, acl: dict[str, Any] | None = None) -> None:
-    """Route until SIGINT or SIGTERM (from the main thread). BusError if it cannot listen.
-    ``acl``: the access-control config it enforces (needed with ``bus.access_control``)."""
+def main(
+    bus: BusConfig,
+    listen: list[str] | None = None,
+    end_robot: str | None = None,
+    acl: dict[str, Any] | None = None,
+) -> None:
+    """Route until SIGINT or SIGTERM (from the main thread), or with ``end_robot`` until that
+    robot's referee has reported and its services have left (services/run_end.py). BusError if it
+    cannot listen. ``acl``: the access-control config it enforces (needed with
+    ``bus.access_control``)."""
     bus = with_listen(bus, listen)
     stop = threading.Event()
 
@@ -63,13 +72,22 @@ def main(bus: BusConfig, listen: list[str] | None = None, acl: dict[str, Any] | 
 
     previous: dict[int, Any] = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with open_session(bus, "router", acl=acl):
+        with open_session(bus, "router", acl=acl) as session:
             rules = "access control on (default deny)" if bus.access_control else "access control OFF"
             log(f"{describe_session(bus, 'router')}, {rules}")
+            close = None
+            if end_robot is not None:
+                from services.run_end import router_end  # the graph's modules: not for `vbt --help`
+
+                close = router_end(session, end_robot, stop)
             # In slices: a signal the kernel hands to one of Zenoh's threads sets Python's flag
             # but wakes no untimed wait, and the handler runs only when this thread wakes.
+            heartbeat = Heartbeat.from_env("router")  # for a container's healthcheck
             while not stop.wait(SIGNAL_POLL_S):
-                pass
+                heartbeat.beat("ready", time.monotonic())
+            heartbeat.write("stopped", time.monotonic())
+            if close is not None:
+                close()
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -81,11 +99,13 @@ def cmd_router(args: argparse.Namespace) -> int:
         from services.service import exit_with_parent
 
         exit_with_parent(args.parent_pid)
+    end_robot = None
     try:
         acl = None
         if args.config:
             graph = load_graph(Path(args.config))
-            bus, acl = graph.bus, router_acl(graph)
+            bus, end_robot = graph.bus, (graph.robot if graph.end_with_referee else None)
+            acl = router_acl(graph)
         else:
             bus = BusConfig()
         bus = with_listen(bus, args.listen)
@@ -96,7 +116,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         print(f"vbt router: {error}", file=sys.stderr)
         return 2
     try:
-        main(bus, acl=acl)
+        main(bus, end_robot=end_robot, acl=acl)
     except BusError as error:
         print(f"vbt router: {error}", file=sys.stderr)
         return 1
