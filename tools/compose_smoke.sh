@@ -45,6 +45,10 @@ if [ -n "${TORCH_FIND_LINKS:-}" ]; then
 fi
 
 mkdir -p runs "$out"
+# The bus's passwords, compose's secret vbt_credentials (access control): made once, kept after.
+vbt=$(command -v vbt || echo .venv/bin/vbt)
+[ -f deploy/credentials ] || "$vbt" credentials create deploy/credentials --config config/compose.toml \
+  || fail "cannot make deploy/credentials"
 rm -rf runs/compose-smoke-health-*.json runs/compose-smoke-info.json runs/compose-smoke-report  # an earlier run's
 before=$(ls "$out"/*.mcap 2>/dev/null | sort)
 echo "compose_smoke: building (BASE=$BASE${TORCH_WHEELS:+, torch from $TORCH_WHEELS}, commit $VBT_GIT_COMMIT)"
