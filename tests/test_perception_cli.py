@@ -96,7 +96,8 @@ def test_extract_json_on_rendered_and_real_frames(
     truth = read_sample(dataset, sid)["line"]
     assert run(["extract", "--method", "ealf", "--json", "--overlay", str(tmp_path), str(rendered)]) == 0
     (result,) = json.loads(capsys.readouterr().out)
-    assert set(result) == {"file", "contact", "center_px", "angle_rad", "s1", "s2", "xi", "time_ms"}
+    keys = {"file", "contact", "center_px", "angle_rad", "s1", "s2", "xi", "time_ms"}
+    assert set(result) == keys | {"measurement", "reason", "corner"}
     assert result["contact"] is True and result["file"] == str(rendered)
     line = ContourLine(result["center_px"], result["angle_rad"])
     if read_sample(dataset, sid)["contour_px"].shape[0] > 100 and truth is not None:
@@ -210,7 +211,7 @@ def test_eval_extractors_scores_an_exact_detector_zero(
         def extract(self, depth_u8: np.ndarray) -> ContourLine | None:
             return truth[depth_u8.tobytes()]
 
-    monkeypatch.setattr(perception_cli, "_load_extractor", lambda method, threads=None: (Oracle(), ""))
+    monkeypatch.setattr(perception_cli, "_load_extractor", lambda method, *options: (Oracle(), ""))
     table, _ = perception_cli.evaluate_extractors(dataset, tmp_path / "eval", ["ealf"], progress=False)
     entry = table["all"]["ealf"]
     assert entry["discrepancy_pct"] == 0.0
