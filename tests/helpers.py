@@ -133,8 +133,10 @@ class Impersonation:
         )
 
     def signed(self, message: Message) -> Message:
-        """``message`` as this service would send it (its header's sender and epoch replaced)."""
-        header = message.header.model_copy(update={"sender": self.zid, "epoch": self.epoch})
+        """``message`` as this service would send it: its header's sender and epoch replaced,
+        numbered next (a subscriber refuses a number that does not increase)."""
+        self.seq += 1
+        header = message.header.model_copy(update={"sender": self.zid, "epoch": self.epoch, "seq": self.seq})
         return message.model_copy(update={"header": header})
 
     def close(self) -> None:

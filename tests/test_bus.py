@@ -748,8 +748,9 @@ def test_peers_on_loopback(robot: str) -> None:
         src = Impersonation(peer_tool, robot, "src")
         publisher.sender, publisher.epoch = src.zid, src.epoch
         assert wait_until(lambda: publisher.matched)
-        publisher.put(twist(0.03))
-        assert wait_until(lambda: len(node.got) == 1)
+        # Until the sink has seen the tool's session token (it refuses what it cannot place till then).
+        assert wait_until(lambda: publisher.put(twist(0.03)) or len(node.got) >= 1, 5.0, 0.05)
+        assert node.got[0].twist[0] == 0.03
         assert alive_services(peer_tool, robot) == {"sink"}
 
 
