@@ -3,7 +3,7 @@
 The bridge (on the simulated Gen3), the controller and the estimator of the feature-level graph,
 each bound to the sessions it trusts as the Zenoh executor binds them, take on each of their input
 keys ``N`` payloads (100,000 long, 300 short) through the path every input takes in the Zenoh
-executor: the size cap, ``decode``, the sender check (:func:`shared.bus.input_problem`), the
+executor: the size cap, ``decode``, the sender check (:func:`shared.pipeline.trust.input_problem`), the
 node's handler. Every payload is bad in at least one way, drawn at random from:
 
 - random bytes; truncated msgpack of a valid message; valid msgpack of the wrong shape or types
@@ -42,7 +42,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from services.graph import FEATURE_GRAPH, build_node, load_graph  # noqa: E402
-from shared.bus import SequenceCheck, input_problem  # noqa: E402
 from shared.messages import (  # noqa: E402
     MAX_STAMP_NS,
     AppliedReason,
@@ -59,6 +58,7 @@ from shared.messages import (  # noqa: E402
     encode,
 )
 from shared.pipeline.node import NS, Emit, Node  # noqa: E402
+from shared.pipeline.trust import SequenceCheck, input_problem  # noqa: E402
 from shared.safety import SafetyMode  # noqa: E402
 
 LONG, SHORT = 100_000, 300

@@ -44,7 +44,6 @@ from shared.bus import (
     RawSample,
     SessionWatcher,
     health_key,
-    input_problem,
     open_session,
     parse_data_key,
     query_all_health,
@@ -64,6 +63,7 @@ from shared.messages import (
     decode,
     encode,
 )
+from shared.pipeline.trust import input_problem
 from shared.safety import SafetyMode
 
 BACKOFF_START_S = 0.5

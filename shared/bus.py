@@ -31,7 +31,7 @@ import threading
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar
 
@@ -50,7 +50,7 @@ from shared.messages import (
     encode,
 )
 from shared.pipeline.config import BusConfig, check_robot_name
-from shared.pipeline.node import FUTURE_TOLERANCE_NS, NS, StreamKind
+from shared.pipeline.node import NS, StreamKind
 
 KEY_ROOT = "vbt"
 ALIVE = "alive"  # the key segment of liveliness tokens (so no service may be called that)
@@ -772,50 +772,6 @@ class AliveWatcher:
     def close(self) -> None:
         with contextlib.suppress(zenoh.ZError):
             self._subscriber.undeclare()
-
-
-def untrusted_sender(service: str, live: Mapping[str, int], header: Header) -> tuple[str, str] | None:
-    """Why a message said to be from ``service`` is not taken (reason, text), given the service's
-    live sessions (zid -> epoch); None if it comes from the one live session, in its epoch."""
-    if not live:
-        return "no_session", f"no live session of {service!r}: whom to trust is unknown"
-    if len(live) > 1:
-        return "sender", f"{len(live)} live sessions of {service!r}: whom to trust is unknown"
-    ((zid, epoch),) = live.items()
-    if header.sender != zid:
-        return "sender", f"sent by {header.sender[:32]!r}, not by {service!r} ({zid})"
-    if header.epoch != epoch:
-        return "epoch", f"epoch {header.epoch} of {service!r}, whose session's is {epoch}"
-    return None
-
-
-def input_problem(
-    service: str, live: Mapping[str, int], header: Header, now_ns: int
-) -> tuple[str, str] | None:
-    """Why an input said to be from ``service`` is refused (reason, text), or None: it comes from
-    the service's one live session, in its epoch, stamped at most FUTURE_TOLERANCE_NS ahead of
-    ``now_ns`` (the receiver's clock). What every executor's input and the supervisor check."""
-    why = untrusted_sender(service, live, header)
-    if why is None and header.stamp_ns > now_ns + FUTURE_TOLERANCE_NS:
-        why = "future_stamp", f"stamped {(header.stamp_ns - now_ns) / NS:.3g} s ahead of this clock"
-    return why
-
-
-class SequenceCheck:
-    """Per stream: the numbers of one sender's session must increase (a replay, or a message
-    overtaken by a later one, is refused). A new session or epoch starts afresh."""
-
-    def __init__(self) -> None:
-        self._last: dict[str, tuple[str, int, int]] = {}  # stream -> (sender, epoch, seq)
-
-    def problem(self, stream: str, header: Header) -> tuple[str, str] | None:
-        last = self._last.get(stream)
-        if last is not None and last[:2] == (header.sender, header.epoch) and header.seq <= last[2]:
-            return "sequence", f"number {header.seq} after {last[2]}: a replay or out of order"
-        return None
-
-    def admit(self, stream: str, header: Header) -> None:
-        self._last[stream] = (header.sender, header.epoch, header.seq)
 
 
 class SessionWatcher:

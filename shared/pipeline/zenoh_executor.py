@@ -89,7 +89,6 @@ from shared.bus import (
     Publisher,
     RawSample,
     RawSubscriber,
-    SequenceCheck,
     SessionWatcher,
     Subscriber,
     alive_key,
@@ -99,7 +98,6 @@ from shared.bus import (
     describe_session,
     exit_watchdog,
     health_key,
-    input_problem,
     install_log_sink,
     log,
     open_session,
@@ -122,6 +120,7 @@ from shared.messages import (
 )
 from shared.pipeline.config import BusConfig, check_robot_name
 from shared.pipeline.node import NS, Emit, Node, handle_fault
+from shared.pipeline.trust import SequenceCheck, input_problem
 
 RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldest go
 # A recorder's loop wakes for a batch of samples, not for each (a wake-up per sample was a third of
