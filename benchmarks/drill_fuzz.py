@@ -123,8 +123,17 @@ def wire(message: Message, **fields: Any) -> bytes:
 class Fuzzer:
     """Bad payloads for one key, drawn at random (see the module docstring)."""
 
-    def __init__(self, model: type[Message], sender_service: str, cap: int, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        model: type[Message],
+        sender_service: str,
+        cap: int,
+        rng: np.random.Generator,
+        trusted: tuple[str, int] | None = None,
+    ) -> None:
         self.model, self.service, self.cap, self.rng = model, sender_service, cap, rng
+        # The trusted session (id, epoch): the drill's own by default, a real one over Zenoh.
+        self.sender, self.epoch = trusted or (SENDERS[sender_service], EPOCH)
         self.kinds: list[tuple[str, Callable[[int], bytes]]] = [
             ("random_bytes", self.random_bytes),
             ("truncated", self.truncated),
@@ -143,8 +152,8 @@ class Fuzzer:
         fields: dict[str, Any] = {
             "stamp_ns": now_ns,
             "seq": int(self.rng.integers(0, REPLAY_SEQ + 1)),
-            "sender": SENDERS[self.service],
-            "epoch": EPOCH,
+            "sender": self.sender,
+            "epoch": self.epoch,
             **changes,
         }
         return Header(**fields)
@@ -219,7 +228,7 @@ class Fuzzer:
 
     def old_epoch(self, now_ns: int) -> bytes:
         seq = REPLAY_SEQ + 1 + int(self.rng.integers(10**9))
-        return encode(self.message(now_ns, epoch=int(self.rng.integers(0, EPOCH)), seq=seq))
+        return encode(self.message(now_ns, epoch=int(self.rng.integers(0, self.epoch)), seq=seq))
 
     def forged_id(self) -> str:
         return ["", "intruder", self.rng.bytes(16).hex()][int(self.rng.integers(3))]
