@@ -122,6 +122,7 @@ class BridgeNode(Node):
         self.gate = CommandGate(max_age_ns, FUTURE_TOLERANCE_NS)
         self.latch = Latch(resume)
         self.controller_sessions: dict[str, int] = {}
+        self.controller_stopped = False  # the bound controller's latest status is STOPPED
         self.bounds = config.bounds
         self.arm = arm
         self.running = False  # the graph is ready: commands move the arm
@@ -169,7 +170,8 @@ class BridgeNode(Node):
             return self._latch(now_ns, LatchReason.CONTROLLER_LOST, f"sessions now {dict(sessions)}")
         # Unbound: a (restarted) controller's session, bound if it is the only one and newer;
         # the latch stays until released as usual.
-        self.gate.bind(sessions)
+        if self.gate.bind(sessions) is not None:
+            self.controller_stopped = False
         return []
 
     def on_request(self, name: str, now_ns: int) -> dict[str, Any]:
@@ -234,9 +236,10 @@ class BridgeNode(Node):
         # A stop of the bound controller is honoured however late it comes; a RUNNING must be fresh.
         if self.gate.check("safety", status.header, now_ns, fresh=not stopped) is not None:
             return []
+        was_stopped, self.controller_stopped = self.controller_stopped, stopped
         if stopped:
-            if self.latch.latched and self.latch.reason is LatchReason.SAFETY_STOP:
-                return []  # still stopped: stopped already
+            if was_stopped:
+                return []  # still stopped (it says so every step): stopped already, the latch's time kept
             # Stop at once, moving or not: the controller's zero twists may be late or lost.
             return self._latch(now_ns, LatchReason.SAFETY_STOP, status.reason or "")
         if status.mode is SafetyMode.RUNNING:

@@ -590,3 +590,23 @@ def test_the_real_robot_bridge_without_kortex_api_is_one_clear_line() -> None:
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
     assert "kortex_api" in lines[0] and "pip install kortex_api-" in lines[0]
+
+
+def test_a_stopped_controllers_repeated_status_keeps_the_operators_resume() -> None:
+    # on_request: the controller says STOPPED at every step; the operator's resume, made while it
+    # still does, must count when it goes RUNNING (the latch's time is that of the stop).
+    rig = Rig()
+    rig.node.latch.resume = "on_request"
+    rig.start()
+    rig.run(0.2, FORWARD)
+    rig.safety(rig.t + 0.01, SafetyMode.STOPPED)
+    assert rig.node.latch.latched
+    for _ in range(5):
+        rig.safety(rig.t + 0.02, SafetyMode.STOPPED)
+    rig.node.on_request("resume", round((rig.t + 0.01) * NS))
+    for _ in range(3):
+        rig.safety(rig.t + 0.02, SafetyMode.STOPPED)  # still stopped after the request
+    assert rig.node.latch.latched
+    rig.safety(rig.t + 0.02, SafetyMode.RUNNING)
+    assert not rig.node.latch.latched
+    assert rig.node.safety_stops == 1
