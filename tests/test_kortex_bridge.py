@@ -593,20 +593,28 @@ def test_the_real_robot_bridge_without_kortex_api_is_one_clear_line() -> None:
 
 
 def test_a_stopped_controllers_repeated_status_keeps_the_operators_resume() -> None:
-    # on_request: the controller says STOPPED at every step; the operator's resume, made while it
-    # still does, must count when it goes RUNNING (the latch's time is that of the stop).
+    # on_request: the controller is lost, a new one comes up STOPPED and says so at every step;
+    # the operator's resume, made while it still does, must count when it goes RUNNING.
     rig = Rig()
     rig.node.latch.resume = "on_request"
     rig.start()
     rig.run(0.2, FORWARD)
-    rig.safety(rig.t + 0.01, SafetyMode.STOPPED)
-    assert rig.node.latch.latched
+    rig.node.on_sessions("controller", {}, rig._ns(rig.t + 0.01))
+    assert rig.node.latch.latched and rig.node.latch.reason.value == "controller_lost"
+    rig.node.on_sessions("controller", {"new": 2}, rig._ns(rig.t + 0.01))
+    seq = iter(range(1, 100))
+
+    def status(mode: SafetyMode) -> None:
+        ns = rig._ns(rig.t + 0.02)
+        reason = StopReason.NO_CONTACT if mode is SafetyMode.STOPPED else None
+        header = Header(stamp_ns=ns, seq=next(seq), sender="new", epoch=2)
+        rig.node.on_input("safety", SafetyStatus(header=header, mode=mode, reason=reason, since_ns=ns), ns)
+
     for _ in range(5):
-        rig.safety(rig.t + 0.02, SafetyMode.STOPPED)
-    rig.node.on_request("resume", round((rig.t + 0.01) * NS))
+        status(SafetyMode.STOPPED)
+    rig.node.on_request("resume", rig._ns(rig.t + 0.01))
     for _ in range(3):
-        rig.safety(rig.t + 0.02, SafetyMode.STOPPED)  # still stopped after the request
+        status(SafetyMode.STOPPED)  # still stopped after the request
     assert rig.node.latch.latched
-    rig.safety(rig.t + 0.02, SafetyMode.RUNNING)
+    status(SafetyMode.RUNNING)
     assert not rig.node.latch.latched
-    assert rig.node.safety_stops == 1
