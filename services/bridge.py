@@ -165,14 +165,15 @@ class BridgeNode(Node):
         binding = self.gate.binding
         if binding is not None and binding.sender in sessions and len(sessions) == 1:
             return []
+        out: Emits = []
         if binding is not None:  # its session went, or another one came beside it
             self.gate.unbind()
-            return self._latch(now_ns, LatchReason.CONTROLLER_LOST, f"sessions now {dict(sessions)}")
-        # Unbound: a (restarted) controller's session, bound if it is the only one and newer;
-        # the latch stays until released as usual.
+            out = self._latch(now_ns, LatchReason.CONTROLLER_LOST, f"sessions now {dict(sessions)}")
+        # A (restarted) controller's session, bound if it is the only one and newer (its loss and
+        # its return may come in one change); the latch stays until released as usual.
         if self.gate.bind(sessions) is not None:
             self.controller_stopped = False
-        return []
+        return out
 
     def on_request(self, name: str, now_ns: int) -> dict[str, Any]:
         if name != "resume":

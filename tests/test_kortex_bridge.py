@@ -618,3 +618,14 @@ def test_a_stopped_controllers_repeated_status_keeps_the_operators_resume() -> N
     assert rig.node.latch.latched
     status(SafetyMode.RUNNING)
     assert not rig.node.latch.latched
+
+
+def test_a_controller_replaced_in_one_change_is_latched_and_bound_anew() -> None:
+    rig = Rig()
+    rig.start()
+    rig.run(0.2, FORWARD)
+    rig.node.on_sessions("controller", {"successor": 2}, rig._ns(rig.t + 0.01))  # gone and back at once
+    assert rig.node.latch.latched and rig.node.latch.reason.value == "controller_lost"
+    assert rig.node.gate.binding is not None and rig.node.gate.binding.sender == "successor"
+    rig.node.on_sessions("controller", {"older": 1}, rig._ns(rig.t + 0.01))  # an earlier epoch: never
+    assert rig.node.gate.binding is None
