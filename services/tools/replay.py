@@ -26,8 +26,12 @@ controller compare stamps with their own clock and ignore a joint state of a pas
 ``--restamp`` (at ``--rate 1`` only) shifts every stamp of every message (the header's and the
 ``*_ns`` fields) by one offset per pass, so that the first message is stamped when it is replayed
 and each keeps its recorded age; the payloads then differ from the recorded ones in those numbers
-only. Within one burst of messages (the same log time, or ``--max``) Zenoh's priorities may let a
-twist overtake a state sent just before it; each key's order is always the recorded one.
+only, and in their header's sender: the replay stands in for each recorded service that is not
+alive (its session token, its session named as the sender, numbered on across passes), so that
+live services take what it plays as they would the service's; without ``--restamp`` the bytes are
+the recorded ones, whose senders are long gone, and no live service takes them. Within one burst
+of messages (the same log time, or ``--max``) Zenoh's priorities may let a twist overtake a state
+sent just before it; each key's order is always the recorded one.
 
 Offline (``vbt replay FILE --rerun segmenter,estimator --out DIR [--config GRAPH]``): builds
 the named services (the segmenter, the estimator or both) from the recording's graph (or
@@ -427,11 +431,14 @@ def replay_live(
                 f"warning: services alive on the bus publish {keys_text} too (--keys leaves out keys); "
                 "their subscribers take neither while both are there"
             )
-        # The replay stands in for each recorded service that is not alive: its session token,
-        # and its session named in the headers of what it plays (see resign).
+        # Restamped, the replay stands in for each recorded service that is not alive: its
+        # session token, and its session named in the headers of what it plays (see resign).
+        # Otherwise the bytes are the recorded ones, senders included: long gone, refused by all.
         sender, epoch = str(session.zid()), time.time_ns()
         standing_in = sorted(
             {p[1] for k in out_keys.values() if (p := parse_data_key(k)) and p[1] not in live}
+            if shift_stamps
+            else ()
         )
         tokens = [
             session.liveliness().declare_token(session_key(robot, service, sender, epoch))
