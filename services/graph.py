@@ -73,6 +73,12 @@ class SimulationConfig(Strict):
 class GraphConfig(Strict):
     robot: str = "sim"
     nodes: list[str]
+    # Each service (and `vbt router`) ends by itself once the referee reports (docker compose's
+    # graph; `vbt up` ends its services itself): services/run_end.py.
+    end_with_referee: bool = False
+    # Lets settings past the sane limits of services/safety_limits.py through (reported in the
+    # log and the summary); never on a real robot.
+    unsafe_override: bool = False
     bus: BusConfig = BusConfig()
     simulation: SimulationConfig | None = None
     bridge: BridgeConfig = BridgeConfig()
@@ -128,6 +134,13 @@ class GraphConfig(Strict):
             unknown = sorted(set(overrides) - set(cls.inputs))
             if unknown:
                 raise ValueError(f"{name}.inputs: no port {unknown}; its ports are {sorted(cls.inputs)}")
+        return self
+
+    @model_validator(mode="after")
+    def _safety_limits(self) -> GraphConfig:
+        from services import safety_limits
+
+        safety_limits.check(self)  # a ValidationError naming each key past its limit
         return self
 
     # --- what the nodes ask of the graph ----------------------------------------------------------

@@ -1,6 +1,7 @@
 """logger: records every stream of the robot to MCAP, one channel per key.
 
-Each message is written as it travelled (msgpack bytes), on the channel of its key
+Each message is written as it travelled (msgpack bytes; a tactile frame packed without loss, by
+default: services/frame_recording.py), on the channel of its key
 (``vbt/<robot>/<service>/<stream>``), with the JSON Schema of its message model; ``log_time`` is
 when the logger received it, ``publish_time`` its capture stamp, ``sequence`` its header's (modulo
 2**32, MCAP's width). The file's metadata hold the graph, the scenario, the package version and the
@@ -17,7 +18,8 @@ section, counted uncompressed; a larger message gets a file of its own) or span 
 time; each file is complete in itself: the metadata again, every channel and schema again.
 
 Views (``views``, on by default): beside the raw channels, the Foxglove app's view of the same
-messages, which it opens with no extension (``shared/foxglove_views.py``): ``/<service>/<stream>``
+messages, which it opens with no extension (``shared/foxglove_views.py``; the frames' views at most
+``frame_views_hz``, one every 5 s by default: services/frame_recording.py): ``/<service>/<stream>``
 as JSON with a JSON Schema (measurements, estimates, twists, applied twists, safety states, joint
 states, health, the referee's status and report), the tactile frames as ``foxglove.RawImage``
 (``/sensor/frame/rgb``, ``/sensor/frame/depth``), the sensor pose as ``foxglove.FrameTransforms``
@@ -26,7 +28,10 @@ states, health, the referee's status and report), the tactile frames as ``foxglo
 ``foxglove.Log`` (``/log``, from ``vbt/<robot>/<service>/log``). Their ``log_time`` and
 ``publish_time`` are their raw message's. A view that cannot be made (a payload that is not a valid
 message) is counted, and its raw message recorded all the same. ``views = false``: raw channels
-only, a leaner file.
+only, a leaner file. Under load the frames' views go first (``shed_views_after_s``: a frame that
+waited longer than that to be recorded gets none, in the file and live, until the wait is back
+under ``resume_views_below_s``; shared/pipeline/shedding.py); a raw message is always recorded,
+and the health says how many frames were shed (``view_frames_shed``).
 
 Live view (``foxglove_port``, None by default): the same view channels and schemas served over
 Foxglove's WebSocket protocol (foxglove-sdk's server, on ``foxglove_host``; port 0 takes a free
@@ -47,9 +52,11 @@ from __future__ import annotations
 
 import ctypes
 import json
+import os
 import subprocess
 import sys
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO, ClassVar
@@ -57,13 +64,15 @@ from typing import TYPE_CHECKING, Any, BinaryIO, ClassVar
 import foxglove
 import lz4.frame
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
+from services.frame_recording import FramePolicy, FrameStorage
 from shared.foxglove_views import ViewChannel, ViewMessage, Views
 from shared.mcap_writer import LeanMcapWriter
-from shared.messages import LogLine, Message, MessageError, ServiceState
+from shared.messages import LogLine, Message, MessageError, ServiceState, TactileFrame
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import NS, Emits, Node
+from shared.pipeline.shedding import SheddingConfig, ViewShedder
 
 if TYPE_CHECKING:
     from services.graph import GraphConfig
@@ -101,6 +110,21 @@ class LoggerConfig(NodeConfig):
     views: bool = True  # Foxglove's view channels beside the raw ones (false: raw only)
     foxglove_port: int | None = Field(None, ge=0, le=65535)  # serve the views live (0: a free port)
     foxglove_host: str = "127.0.0.1"  # "0.0.0.0" for a Foxglove app on another machine
+    # Tactile frames (services/frame_recording.py): packed without loss, or as they travelled; at
+    # most frames_hz of them (a large value: all; the default keeps a recording under 2 MB per
+    # second of run); their Foxglove views at most frame_views_hz (0: none).
+    frames: FrameStorage = "png"
+    frames_hz: float | None = Field(7.5, gt=0.0)  # every second frame of a 15 Hz sensor
+    frame_views_hz: float | None = Field(0.2, ge=0.0)
+    # Load shedding (shared/pipeline/shedding.py): a frame that waited longer than this to be
+    # recorded gets no views (its raw message is recorded) until the wait is under resume_views_below_s.
+    shed_views_after_s: float | None = Field(0.3, gt=0.0)  # None: never shed
+    resume_views_below_s: float = Field(0.15, ge=0.0)
+
+    @model_validator(mode="after")
+    def _shedding(self) -> LoggerConfig:
+        SheddingConfig(self.shed_views_after_s, self.resume_views_below_s)  # its checks, at load time
+        return self
 
 
 @dataclass
@@ -171,6 +195,7 @@ class LoggerNode(Node):
         self._view_channels: dict[str, int] = {}  # topic -> id, in the current file
         self._streams: dict[str, _Stream] = {}  # every stream seen, in order (for the next file)
         self._views = Views(contour)
+        self._frames = FramePolicy(config.frames, config.frames_hz, config.frame_views_hz)
         self._live: _LiveView | None = None
         self._live_scene_ns: int | None = None  # when the live view last sent the contour
         self._next_n = 0  # the file number to try next
@@ -188,6 +213,11 @@ class LoggerNode(Node):
         self.live_error: str | None = None  # the live view could not start
         self.live_failures = 0  # messages the live view could not send
         self._retry_ns = 0
+        self._shedder = ViewShedder(SheddingConfig(config.shed_views_after_s, config.resume_views_below_s))
+        # The clock of the arrival times (the Zenoh executor's wall clock, set by main): with it a
+        # frame's wait to be recorded is known and the views shed under load; without it (on
+        # simulated time, where nothing falls behind) never.
+        self.clock: Callable[[], int] | None = None
 
     @property
     def live_port(self) -> int | None:
@@ -272,7 +302,9 @@ class LoggerNode(Node):
             if known is None:
                 known = self._streams[stream] = _Stream(f"vbt/{self.robot}/{stream}", self._model(stream))
             channel = self._channels[stream] = self._writer.register_channel(
-                topic=known.topic, message_encoding=MESSAGE_ENCODING, schema_id=self._schema(known.model)
+                topic=known.topic,
+                message_encoding=self._frames.encoding(known.model, MESSAGE_ENCODING),
+                schema_id=self._schema(known.model),
             )
             self._chunk_bytes += CHANNEL_RECORD_BYTES + len(known.topic)  # they go in the open chunk
         return channel
@@ -353,10 +385,24 @@ class LoggerNode(Node):
         try:
             return self._views.convert(stream, self._model(stream), payload, publish_time_ns, seq)
         except MessageError as error:  # not a valid message: recorded raw, as it travelled
-            self.view_failures += 1
-            if self.view_failures == 1:
-                self.report_error(f"no view of {stream}: {error}")
+            self._view_failed(stream, str(error))
+        except Exception as error:
+            # A valid message the view cannot show (a stamp past 2106 overflows Foxglove's uint32
+            # seconds, or any bug of a view): its raw message is recorded all the same.
+            self._view_failed(stream, f"{type(error).__name__}: {error}")
         return []
+
+    def _shed(self, log_time_ns: int) -> bool:
+        """Whether this frame's views are dropped: the recorder has fallen behind (see shedding.py)."""
+        clock = self.clock
+        if clock is None or not (self.config.views or self._live is not None):
+            return False
+        return self._shedder.shed((clock() - log_time_ns) / 1e9)
+
+    def _view_failed(self, stream: str, why: str) -> None:
+        self.view_failures += 1
+        if self.view_failures == 1:
+            self.report_error(f"no view of {stream}: {why}")
 
     def _send_live(self, views: list[ViewMessage], log_time_ns: int) -> None:
         assert self._live is not None
@@ -378,7 +424,18 @@ class LoggerNode(Node):
         log_time_ns = min(max(log_time_ns, 0), MAX_U64)
         if not 0 <= publish_time_ns <= MAX_U64:
             publish_time_ns = log_time_ns
-        views = self._make_views(stream, payload, publish_time_ns, seq)
+        model = self._model(stream)
+        shed = model is TactileFrame and self._shed(log_time_ns)
+        # A frame's views are made only where they go (live, or into the file when due), and not
+        # at all while the logger sheds load.
+        file_views = (
+            not shed
+            and self.config.views
+            and self._frames.kept(model, log_time_ns)  # a frame not recorded has no view in the file
+            and self._frames.views_due(model, log_time_ns)
+        )
+        made = not shed and (file_views or self._live is not None or not self._frames.is_frame(model))
+        views = self._make_views(stream, payload, publish_time_ns, seq) if made else []
         if self._live is not None:
             self._send_live(views, log_time_ns)  # before the file: a full disk does not stop it
         if self._writer is None:
@@ -388,7 +445,11 @@ class LoggerNode(Node):
                 self.unwritten += 1
                 return
             self._reopen(log_time_ns)
-        if not self.config.views:
+        stored = self._frames.store(model, payload, log_time_ns)
+        if stored is None:
+            return  # a frame beyond frames_hz (counted)
+        payload = stored
+        if not file_views:
             views = []
         record_bytes = (
             MESSAGE_RECORD_BYTES + len(payload) + sum(MESSAGE_RECORD_BYTES + len(v.data) for v in views)
@@ -463,14 +524,30 @@ class LoggerNode(Node):
             "views": self.config.views,
             "view_messages": self.view_messages,
             "view_failures": self.view_failures,
+            "frames_skipped": self._frames.skipped,
+            "frames_stored_share": (
+                round(self._frames.stored_bytes / self._frames.raw_bytes, 4)
+                if self._frames.raw_bytes
+                else None
+            ),
             "live_port": self.live_port,
             "live_sent": 0 if self._live is None else self._live.sent,
             "live_failures": self.live_failures,
+            "view_frames_shed": self._shedder.frames_shed,
+            "views_shedding": self._shedder.shedding,
+            "shed_episodes": self._shedder.episodes,
+            "record_lag_max_s": round(self._shedder.max_lag_s, 4),
         }
 
 
+GIT_COMMIT_ENV = "VBT_GIT_COMMIT"  # set where there is no checkout (the image: a build argument)
+
+
 def git_commit() -> str:
-    """The commit of the checkout this runs from, or "unknown" (an installed copy has none)."""
+    """$VBT_GIT_COMMIT if set, else the commit of the checkout this runs from, else "unknown"."""
+    explicit = os.environ.get(GIT_COMMIT_ENV, "").strip()
+    if explicit and explicit != "unknown":
+        return explicit
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"],
@@ -565,4 +642,6 @@ def main(graph: GraphConfig) -> None:
     from shared.pipeline.zenoh_executor import run_node
 
     keep_large_buffers()
-    run_node(build(graph), graph.robot, graph.bus, graph.nodes)
+    node = build(graph)
+    node.clock = time.time_ns  # the executor's arrival times are the wall clock's
+    run_node(node, graph.robot, graph.bus, graph.nodes)

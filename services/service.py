@@ -3,8 +3,9 @@
 This is what `vbt up` starts for each service and what each docker compose container runs. It
 loads the graph (``config/sim.toml`` by default, or the JSON `vbt up` writes), checks that NAME
 is one of its services, and runs that service's ``main``: the node on the Zenoh executor until
-SIGINT or SIGTERM. A bad graph or a service that cannot be built is a clear error (exit 2); a bus
-that cannot be joined exits 1.
+SIGINT or SIGTERM (or, with the graph's ``end_with_referee``, until the referee's report:
+services/run_end.py; the referee then exits with the verdict). A bad graph or a service that
+cannot be built is a clear error (exit 2); a bus that cannot be joined exits 1.
 """
 
 from __future__ import annotations
@@ -15,9 +16,13 @@ import importlib
 import os
 import signal
 import sys
+from collections.abc import Callable
+from contextlib import ExitStack
 
 from services.graph import SERVICES, load_graph
+from services.run_end import watch_for_end
 from shared.bus import BusError
+from shared.pipeline.priority import apply_priority
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
@@ -33,6 +38,10 @@ def exit_with_parent(parent_pid: int) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def _say(name: str) -> Callable[[str], None]:
+    return lambda text: print(f"vbt service {name}: {text}", file=sys.stderr, flush=True)
+
+
 def cmd_service(args: argparse.Namespace) -> int:
     if args.parent_pid is not None:
         exit_with_parent(args.parent_pid)
@@ -41,10 +50,17 @@ def cmd_service(args: argparse.Namespace) -> int:
         if args.name not in graph.nodes:
             raise ValueError(f"{args.name!r} is not a service of this graph: {', '.join(graph.nodes)}")
         module = importlib.import_module(f"services.{args.name}")
-        nice = getattr(graph, args.name).nice
-        if nice:
-            os.nice(nice)  # this process yields the CPU to the control path's
-        module.main(graph)
+        section = getattr(graph, args.name)
+        # Before the bus and the node's threads: every thread of the process inherits it.
+        apply_priority(section.sched, section.rt_priority, section.nice, log=_say(args.name))
+        with ExitStack() as stack:
+            watch = (
+                watch_for_end(stack, graph.bus, graph.robot, args.name) if graph.end_with_referee else None
+            )
+            module.main(graph)
+        verdict = None if watch is None else watch.exit_code()
+        if args.name == "referee" and verdict is not None:
+            return verdict  # the run's verdict as this container's exit status (services/run_end.py)
     except ValueError as error:
         print(f"vbt service {args.name}: {error}", file=sys.stderr)
         return 2

@@ -30,7 +30,8 @@ KEY_PACKAGES = (
     "pydantic",
 )
 
-_REPO = Path(__file__).resolve().parents[2]
+# git finds the checkout from this module's folder upwards (an installed copy has none: "unknown").
+_HERE = Path(__file__).resolve().parent
 
 
 def git_commit() -> str:
@@ -42,13 +43,13 @@ def git_commit() -> str:
         return given
     try:
         head = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=_REPO, capture_output=True, text=True, timeout=5, check=False
+            ["git", "rev-parse", "HEAD"], cwd=_HERE, capture_output=True, text=True, timeout=5, check=False
         )
         if head.returncode != 0 or not head.stdout.strip():
             return "unknown"
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=_REPO,
+            cwd=_HERE,
             capture_output=True,
             text=True,
             timeout=5,
@@ -123,16 +124,19 @@ def provenance_header(command: str, info: dict[str, object] | None = None) -> st
 _MARK = "<!-- {} {} -->"
 
 
-def write_section(path: str | Path, name: str, body: str, command: str) -> Path:
+def write_section(
+    path: str | Path, name: str, body: str, command: str, info: dict[str, object] | None = None
+) -> Path:
     """Write ``body`` under a provenance header for ``command`` between the markers
     ``<!-- BEGIN name -->`` and ``<!-- END name -->`` of the Markdown page ``path``: the block is
     replaced where it stands, or appended to the page (made if missing); the rest of the page is
-    kept byte for byte."""
+    kept byte for byte. ``info``: the machine the figures were measured on, when they were saved
+    by an earlier run (default: this one, now)."""
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise ValueError(f"section name {name!r}: letters, digits, '_', '.' and '-' only")
     path = Path(path)
     begin, end = _MARK.format("BEGIN", name), _MARK.format("END", name)
-    block = f"{begin}\n{provenance_header(command)}\n{body.rstrip()}\n{end}"
+    block = f"{begin}\n{provenance_header(command, info)}\n{body.rstrip()}\n{end}"
     text = path.read_text() if path.exists() else ""
     start = text.find(begin)
     if start >= 0:

@@ -38,6 +38,9 @@ from typing import Any
 
 import numpy as np
 
+from services.tools.report_marks import break_at_gaps, gaps, stop_labels
+from services.tools.report_sanity import Skipped, sane_messages, warning_lines
+from shared.frame_codec import FRAME_ENCODING
 from shared.messages import (
     AppliedTwist,
     ContourMeasurement,
@@ -110,7 +113,9 @@ class RecordingFile:
 
 def _is_raw(topic: str, encoding: str) -> bool:
     """A channel as the pipeline sent it: ``vbt/<robot>/<service>/<stream>``, msgpack."""
-    return encoding == MESSAGE_ENCODING and topic.startswith("vbt/") and topic.count("/") == 3
+    return (
+        encoding in (MESSAGE_ENCODING, FRAME_ENCODING) and topic.startswith("vbt/") and topic.count("/") == 3
+    )
 
 
 def _stream_of(topic: str) -> str:
@@ -124,7 +129,7 @@ def read_file(path: Path) -> RecordingFile:
     summary = info(path)
     reader = RecordingReader(path)
     streams: dict[str, list[RecordedMessage]] = {}
-    for message in reader.messages():
+    for message in reader.messages(unpack_frames=False):  # frames are counted, not looked at
         # The pipeline's own channels only: views beside them (Foxglove's JSON) are derived data.
         if not _is_raw(message.topic, reader.channels[message.channel_id].message_encoding):
             continue
@@ -273,6 +278,8 @@ class Run:
     t0_ns: int
     t_end_s: float
     rejected: int = 0  # payloads that did not decode as their channel's model
+    # Decoded messages left out as implausible (non-finite, absurd values or stamps), per stream.
+    skipped: dict[str, Skipped] = field(default_factory=dict)
     truth: str = "none"  # "referee report", "referee status" or "none"
     report: TrialReport | None = None
     contour: np.ndarray | None = None  # (N, 3) in B
@@ -312,6 +319,7 @@ def build_run(label: str, files: list[RecordingFile]) -> Run:
         for name, messages in file.streams.items():
             streams.setdefault(name, []).extend(messages)
     rejected = 0
+    skipped: dict[str, Skipped] = {}
 
     def take(schema: str, model: type[Message], prefer: str = "") -> list[Any]:
         nonlocal rejected
@@ -320,7 +328,7 @@ def build_run(label: str, files: list[RecordingFile]) -> Run:
             return []
         decoded, bad = _decoded(streams[name], model)
         rejected += bad
-        return decoded
+        return sane_messages(decoded, skipped.setdefault(name, Skipped()))
 
     status: list[RefereeStatus] = take("RefereeStatus", RefereeStatus, "referee/status")
     reports: list[TrialReport] = take("TrialReport", TrialReport, "referee/report")
@@ -336,6 +344,7 @@ def build_run(label: str, files: list[RecordingFile]) -> Run:
     t0 = _time_zero(status, applied, streams)
     stamps = [m.publish_time for ms in streams.values() for m in ms[-1:]]
     run = Run(label, files, settings, t0, (max(stamps) - t0) / 1e9 if stamps else 0.0, rejected)
+    run.skipped = {n: k for n, k in skipped.items() if k.count}
 
     def t(stamp_ns: int | float) -> float:
         return (stamp_ns - t0) / 1e9
@@ -687,6 +696,8 @@ def run_entry(run: Run) -> dict[str, Any]:
         "messages": sum(s["messages"] for s in streams.values()),
         "sequence_gaps": {n: s["missing"] for n, s in sorted(streams.items()) if s["missing"]},
         "rejected": run.rejected,
+        "skipped": {n: {"messages": k.count, "reasons": k.reasons} for n, k in sorted(run.skipped.items())},
+        "warnings": warning_lines(run.skipped),
         "other_channels": dict(sorted(others.items())),
         "rates_hz": {n: s["rate_hz"] for n, s in sorted(streams.items())},
         "latency_ms": {"capture_to_twist": _percentiles(latency)},
@@ -934,7 +945,7 @@ def features_figure(runs: Sequence[Run], path: Path, title: str) -> None:
     for ax in axes[-1]:
         ax.set_xlabel("t [s] from the start of the motion")
     fig.suptitle(title, fontsize=10)
-    fig.subplots_adjust(left=0.07, right=0.98, top=0.93, bottom=0.06, hspace=0.12, wspace=0.2)
+    fig.subplots_adjust(left=0.09, right=0.98, top=0.93, bottom=0.06, hspace=0.12, wspace=0.3)
     _save(fig, path)
 
 
@@ -959,9 +970,14 @@ def twist_figure(runs: Sequence[Run], path: Path, title: str) -> None:
                 peak = max(peak, float(np.nanmax(np.abs(a["twist"][:, j]))) * scale)
             if run.has("twist"):
                 c = run.series["twist"]
+                down = gaps(c["t"])  # the controller sent nothing: not drawn across, marked
+                t_c, twist_c = break_at_gaps(c["t"], c["twist"][:, j], down)
+                for k, (a, b) in enumerate(down):
+                    label = "no commands (controller down)" if j == 0 and k == 0 and run is runs[0] else None
+                    ax.axvspan(a, b, facecolor="none", edgecolor="0.4", hatch="xx", lw=0, label=label)
                 ax.plot(
-                    c["t"],
-                    c["twist"][:, j] * scale,
+                    t_c,
+                    twist_c * scale,
                     color=colour,
                     lw=0.8,
                     ls="--",
@@ -970,9 +986,10 @@ def twist_figure(runs: Sequence[Run], path: Path, title: str) -> None:
                 )
                 peak = max(peak, float(np.nanmax(np.abs(c["twist"][:, j]))) * scale)
                 if j == 0:
+                    t_d, v_xd = break_at_gaps(c["t"], c["v_xd"], down)
                     ax.plot(
-                        c["t"],
-                        c["v_xd"] * scale,
+                        t_d,
+                        v_xd * scale,
                         color="k",
                         lw=0.7,
                         ls=":",
@@ -991,14 +1008,17 @@ def twist_figure(runs: Sequence[Run], path: Path, title: str) -> None:
             ax.axhline(hi, color="tab:red", lw=0.8, ls="--")
         ax.set_ylabel(f"{name} [{unit}]")
         _mark_events(ax, runs)
-        ax.legend(fontsize=6, loc="upper right")
+        if j == 0:  # v_x's legend is the long one: above its plot, not over the data
+            ax.legend(fontsize=6, loc="lower left", bbox_to_anchor=(0.0, 1.02), ncol=3, frameon=False)
+        else:
+            ax.legend(fontsize=6, loc="upper right", framealpha=0.6)
     handles = _event_handles(runs)
     if handles:
-        fig.legend(handles=handles, loc="upper left", fontsize=7, ncol=2)
+        fig.legend(handles=handles, loc="upper right", fontsize=7, ncol=2)
     for ax in axes[-1]:
         ax.set_xlabel("t [s] from the start of the motion")
     fig.suptitle(title + " (twist of the sensor in C)", fontsize=10)
-    fig.subplots_adjust(left=0.07, right=0.98, top=0.92, bottom=0.08, hspace=0.12, wspace=0.2)
+    fig.subplots_adjust(left=0.08, right=0.98, top=0.86, bottom=0.08, hspace=0.12, wspace=0.22)
     _save(fig, path)
 
 
@@ -1051,8 +1071,10 @@ def safety_figure(runs: Sequence[Run], path: Path, title: str) -> None:
                     start = k
         else:
             ax.text(0.0, y, "  no safety states recorded", va="center", fontsize=8)
-        for stop in run.stops:
-            ax.annotate(stop.reason, (stop.start_s, y + 0.32), fontsize=7, color=STOP_COLOUR, rotation=20)
+        labels = stop_labels([(stop.start_s, stop.reason) for stop in run.stops], run.t_end_s)
+        for k, (t_stop, text) in enumerate(labels):
+            # Alternating heights: neighbouring labels of different reasons do not overlap.
+            ax.annotate(text, (t_stop, y + 0.32 + 0.12 * (k % 2)), fontsize=7, color=STOP_COLOUR)
         for push in run.pushes:
             ax.broken_barh(
                 [(push.start_s, push.duration_s)],
@@ -1277,6 +1299,7 @@ def index_html(summary: dict[str, Any], figures: dict[str, bytes], runs: Sequenc
                     ("duration [s]", entry["duration_s"]),
                     ("messages", entry["messages"]),
                     ("rejected (did not decode)", entry["rejected"]),
+                    ("skipped (implausible values)", sum(k["messages"] for k in entry["skipped"].values())),
                     ("capture to twist median [ms]", latency["median"]),
                     ("capture to twist p99 [ms]", latency["p99"]),
                     ("contour", entry["contour"]),
@@ -1415,6 +1438,9 @@ def write_run_report(
         return failed(f"the report failed: {error}")
     except Exception as error:  # a bug here must not take the run's outputs with it
         return failed(f"the report failed: {type(error).__name__}: {error}")
+    for run in report.summary["runs"]:
+        for line in run["warnings"]:
+            (log or print)(f"report: warning: {run['label']}: {line}")
     (log or print)(f"report in {report.index}")
     return True
 
@@ -1427,6 +1453,9 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"vbt report: {error}", file=sys.stderr)
         return 2
     runs = report.summary["runs"]
+    for run in runs:
+        for line in run["warnings"]:
+            print(f"vbt report: warning: {run['label']}: {line}", file=sys.stderr)
     print(f"{len(runs)} run(s), {sum(r['messages'] for r in runs)} messages; report in {report.index}")
     for t in report.summary["trials"]:
         rmse = ", ".join(f"{k} {_fmt(v)}" for k, v in (t.get("rmse") or {}).items())

@@ -60,8 +60,10 @@ class SimTrial:
         self.nodes = {n.service: n for n in built}
         self.referee = self.nodes["referee"]
         assert isinstance(self.referee, RefereeNode)
+        # A recorded run is stamped from its wall-clock start (whole milliseconds), not from 1970.
+        epoch_ns = time.time_ns() // 1_000_000 * 1_000_000 if "logger" in graph.nodes else 0
         self.executor = SimExecutor(
-            built, graph.sim_links(), seed=[self.sim.seed, self.sim.trial, 2], wire=wire
+            built, graph.sim_links(), seed=[self.sim.seed, self.sim.trial, 2], wire=wire, epoch_ns=epoch_ns
         )
         self.wall_time_s = 0.0
 
@@ -84,7 +86,7 @@ class SimTrial:
         self.executor.run(end, stop=lambda: referee.done, after_event=progress)
         if referee.done:
             # The verdict's instant to its end: the logger gets the report the referee just published.
-            self.executor.run(self.executor.now_ns / 1e9)
+            self.executor.run(self.executor.elapsed_s)
         self.wall_time_s += time.perf_counter() - start
 
     def close(self) -> None:
@@ -366,6 +368,7 @@ def _mean_or_none(values: list[float | None]) -> float | None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from services.safety_limits import waived as unsafe_waived
     from services.tools.figures import write_trial_figures
     from services.tools.report import write_run_report
 
@@ -410,6 +413,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 130
     out.mkdir(parents=True, exist_ok=True)
     summary = summary_json(results)
+    waived = unsafe_waived(graph) if graph is not None else []
+    summary["unsafe_override"] = waived  # the sane limits the graph waived
+    for text in waived:
+        print(f"vbt run: warning: unsafe_override: {text}", file=sys.stderr)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     title = f"{summary['scenario']}, {args.controller}, vmax {summary['vmax'] * 100:.2f} cm/s"
     write_trial_figures(results, results[0].xi_desired, out, title)
