@@ -26,6 +26,7 @@ from shared.bus import (
     Publisher,
     RawSample,
     Subscriber,
+    alive_key,
     data_key,
     query_health,
     source_key,
@@ -449,7 +450,8 @@ def test_bad_commands_move_nothing_and_one_good_command_moves_once(
     )
     key = source_key(robot, bridge.sources["twist"])
     controller = Impersonation(tool, robot, "controller")  # the session the bridge binds to
-    with running([bridge], robot, bus, ["bridge"], tool=tool):
+    alive = tool.liveliness().declare_token(alive_key(robot, "controller"))  # its graph-ready waits for it
+    with running([bridge], robot, bus, ["bridge", "controller"], tool=tool):
         publisher = tool.declare_publisher(key)
         assert wait_until(lambda: publisher.matching_status.matching)
         assert wait_until(lambda: health(tool, robot, "bridge").details.get("running") is True)
@@ -466,6 +468,7 @@ def test_bad_commands_move_nothing_and_one_good_command_moves_once(
         time.sleep(0.3)
         publisher.undeclare()
     watcher.close()
+    alive.undeclare()
     controller.close()
     answers = [decode(AppliedTwist, p) for p in applied]
     commanded = [a for a in answers if a.command_seq is not None]
