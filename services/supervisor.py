@@ -47,7 +47,6 @@ from shared.bus import (
     RawSample,
     SessionWatcher,
     health_key,
-    input_problem,
     open_session,
     parse_data_key,
     query_all_health,
@@ -68,6 +67,7 @@ from shared.messages import (
     encode,
 )
 from shared.pipeline.config import with_port
+from shared.pipeline.trust import input_problem
 from shared.safety import SafetyMode
 
 BACKOFF_START_S = 0.5
