@@ -109,7 +109,7 @@ def watch_for_end(stack: ExitStack, bus: BusConfig, robot: str, service: str) ->
         signal_self()
 
     watch = ReportWatch(robot, EXIT_DELAY_S.get(service, DEFAULT_EXIT_DELAY_S), stop)
-    session = stack.enter_context(open_session(bus, "tool"))
+    session = stack.enter_context(open_session(bus, "tool", user=service))  # as itself, under access control
     subscriber = subscribe_robot(session, robot, watch.on_sample, pattern="referee/report")
     stack.callback(subscriber.close)
     return watch

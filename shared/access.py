@@ -41,6 +41,7 @@ RESUME_REQUEST = "resume"
 # What the supervisor subscribes to and asks (services.supervisor.WATCHED and its report request).
 SUPERVISOR_STREAMS = ("controller/twist", "controller/safety", "referee/status", "referee/report")
 SUPERVISOR_REQUESTS = ("referee/metrics",)
+REFEREE_REPORT = "referee/report"
 
 SubjectKind = Literal["usernames", "cert_common_names"]
 
@@ -79,6 +80,9 @@ def grants_for(robot: str, wiring: Mapping[str, ServiceWiring]) -> dict[str, Gra
         # Its readiness token and the one naming its session (``.../alive/<service>/<zid>/<epoch>``).
         g.token = {f"{p}/alive/{service}", f"{p}/alive/{service}/**"}
         g.receive |= {f"{p}/{source}" for source in wired.sources}
+        # Every service may hear the referee's report: with end_with_referee it ends the run
+        # (services/run_end.py); only the referee may put it.
+        g.receive.add(f"{p}/{REFEREE_REPORT}")
         if wired.records_all:
             g.receive.add(f"{p}/**")
         grants[service] = g

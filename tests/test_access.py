@@ -72,7 +72,8 @@ def test_only_the_controller_puts_commands_and_only_the_operator_resumes() -> No
     assert "vbt/sim/controller/safety" in grants[REPLAY_USER].deny_put
     # What the graph wires: the bridge reads the controller's twist, the logger everything.
     assert "vbt/sim/controller/twist" in grants["bridge"].receive
-    assert grants["logger"].receive == {"vbt/sim/**"}
+    assert "vbt/sim/**" in grants["logger"].receive
+    assert all("vbt/sim/referee/report" in grants[n].receive for n in graph.nodes)  # the run's end
     acl = router_acl(graph)
     assert acl is not None and acl["default_permission"] == "deny"
     assert {s["id"] for s in acl["subjects"]} == set(users(graph.nodes))
