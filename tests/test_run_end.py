@@ -144,7 +144,7 @@ def test_the_referees_verdict_survives_the_exit_watchdog(monkeypatch: pytest.Mon
     monkeypatch.setattr(run_end, "signal_self", lambda: statuses.append(bus_module._exit_status))
     monkeypatch.setattr(bus_module, "_exit_status", 0)
     with ExitStack() as stack:
-        monkeypatch.setattr(run_end, "open_session", lambda bus, role: _NullSession())
+        monkeypatch.setattr(run_end, "open_session", lambda bus, role, **options: _NullSession())
         monkeypatch.setattr(run_end, "subscribe_robot", lambda *a, **k: _NullSubscriber())
         watch = watch_for_end(stack, BusConfig(), "sim", "referee")
         watch.delay_s = 0.0
