@@ -25,6 +25,7 @@ x-vbt: &vbt
       VBT_GIT_COMMIT: ${VBT_GIT_COMMIT:-unknown}
   image: vbt-mpc:latest
   init: true  # a real PID 1, so that `docker compose stop` reaches vbt with SIGTERM at once
+  secrets: [vbt_credentials]  # the bus's passwords (config/compose.toml's bus.credentials)
 
 # Healthy while the heartbeat file the service rewrites each second is fresh and says ready or
 # degraded (deploy/healthcheck.sh: the shell, date and stat; no Python, no bus session). The
@@ -83,3 +84,9 @@ services:
     <<: *service
     command: ["service", "referee", "--config", "config/compose.toml"]
     restart: "no"  # its exit status is the verdict (1: not completed), not a failure to retry
+
+# Access control: each container authenticates to the router with its user's password. Make the
+# file once: vbt credentials create deploy/credentials --config config/compose.toml
+secrets:
+  vbt_credentials:
+    file: ./deploy/credentials

@@ -3,7 +3,7 @@
 The bridge (on the simulated Gen3), the controller and the estimator of the feature-level graph,
 each bound to the sessions it trusts as the Zenoh executor binds them, take on each of their input
 keys ``N`` payloads (100,000 long, 300 short) through the path every input takes in the Zenoh
-executor: the size cap, ``decode``, the sender check (:func:`shared.bus.input_problem`), the
+executor: the size cap, ``decode``, the sender check (:func:`shared.pipeline.trust.input_problem`), the
 node's handler. Every payload is bad in at least one way, drawn at random from:
 
 - random bytes; truncated msgpack of a valid message; valid msgpack of the wrong shape or types
@@ -42,7 +42,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from services.graph import FEATURE_GRAPH, build_node, load_graph  # noqa: E402
-from shared.bus import SequenceCheck, input_problem  # noqa: E402
 from shared.messages import (  # noqa: E402
     MAX_STAMP_NS,
     AppliedReason,
@@ -59,6 +58,7 @@ from shared.messages import (  # noqa: E402
     encode,
 )
 from shared.pipeline.node import NS, Emit, Node  # noqa: E402
+from shared.pipeline.trust import SequenceCheck, input_problem  # noqa: E402
 from shared.safety import SafetyMode  # noqa: E402
 
 LONG, SHORT = 100_000, 300
@@ -123,8 +123,17 @@ def wire(message: Message, **fields: Any) -> bytes:
 class Fuzzer:
     """Bad payloads for one key, drawn at random (see the module docstring)."""
 
-    def __init__(self, model: type[Message], sender_service: str, cap: int, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        model: type[Message],
+        sender_service: str,
+        cap: int,
+        rng: np.random.Generator,
+        trusted: tuple[str, int] | None = None,
+    ) -> None:
         self.model, self.service, self.cap, self.rng = model, sender_service, cap, rng
+        # The trusted session (id, epoch): the drill's own by default, a real one over Zenoh.
+        self.sender, self.epoch = trusted or (SENDERS[sender_service], EPOCH)
         self.kinds: list[tuple[str, Callable[[int], bytes]]] = [
             ("random_bytes", self.random_bytes),
             ("truncated", self.truncated),
@@ -143,8 +152,8 @@ class Fuzzer:
         fields: dict[str, Any] = {
             "stamp_ns": now_ns,
             "seq": int(self.rng.integers(0, REPLAY_SEQ + 1)),
-            "sender": SENDERS[self.service],
-            "epoch": EPOCH,
+            "sender": self.sender,
+            "epoch": self.epoch,
             **changes,
         }
         return Header(**fields)
@@ -219,7 +228,7 @@ class Fuzzer:
 
     def old_epoch(self, now_ns: int) -> bytes:
         seq = REPLAY_SEQ + 1 + int(self.rng.integers(10**9))
-        return encode(self.message(now_ns, epoch=int(self.rng.integers(0, EPOCH)), seq=seq))
+        return encode(self.message(now_ns, epoch=int(self.rng.integers(0, self.epoch)), seq=seq))
 
     def forged_id(self) -> str:
         return ["", "intruder", self.rng.bytes(16).hex()][int(self.rng.integers(3))]

@@ -5,7 +5,10 @@ There is no zenohd on PyPI, but a zenoh-python session in router mode is one: it
 SIGINT or SIGTERM, then closes and exits 0 within a second.
 
 ``vbt router [--config GRAPH] [--listen ENDPOINT ...]``; without ``--config`` the bus is
-:class:`BusConfig`'s defaults (``tcp/127.0.0.1:7447``). Also runnable as ``python -m services.router``.
+:class:`BusConfig`'s defaults (``tcp/127.0.0.1:7447``, no access control). With a graph whose bus
+has ``access_control`` it enforces the graph's rules (:func:`services.access.router_acl`) and
+admits only the users of its credentials file (or, with ``[bus.tls]``, of its CA's certificates).
+Also runnable as ``python -m services.router``.
 """
 
 from __future__ import annotations
@@ -17,21 +20,29 @@ import threading
 import time
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
+from services.access import router_acl
 from shared.bus import SIGNAL_POLL_S, BusError, describe_session, exit_watchdog, log, open_session
 from shared.pipeline.config import BusConfig
 from shared.pipeline.heartbeat import Heartbeat
+
+if TYPE_CHECKING:
+    from services.graph import GraphConfig
 
 
 def load_bus(path: Path) -> BusConfig:
     """The bus of a graph file (TOML, or the JSON `vbt up` writes); ValueError naming the file,
     the line and the field."""
-    from services.graph import load_graph
-
     return load_graph(path).bus
+
+
+def load_graph(path: Path) -> GraphConfig:
+    from services.graph import load_graph as load
+
+    return load(path)
 
 
 def with_listen(bus: BusConfig, listen: list[str] | None) -> BusConfig:
@@ -41,10 +52,16 @@ def with_listen(bus: BusConfig, listen: list[str] | None) -> BusConfig:
     return BusConfig.model_validate({**bus.model_dump(), "router_listen": listen})
 
 
-def main(bus: BusConfig, listen: list[str] | None = None, end_robot: str | None = None) -> None:
+def main(
+    bus: BusConfig,
+    listen: list[str] | None = None,
+    end_robot: str | None = None,
+    acl: dict[str, Any] | None = None,
+) -> None:
     """Route until SIGINT or SIGTERM (from the main thread), or with ``end_robot`` until that
     robot's referee has reported and its services have left (services/run_end.py). BusError if it
-    cannot listen."""
+    cannot listen. ``acl``: the access-control config it enforces (needed with
+    ``bus.access_control``)."""
     bus = with_listen(bus, listen)
     stop = threading.Event()
 
@@ -55,8 +72,9 @@ def main(bus: BusConfig, listen: list[str] | None = None, end_robot: str | None 
 
     previous: dict[int, Any] = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with open_session(bus, "router") as session:
-            log(f"{describe_session(bus, 'router')}")
+        with open_session(bus, "router", acl=acl) as session:
+            rules = "access control on (default deny)" if bus.access_control else "access control OFF"
+            log(f"{describe_session(bus, 'router')}, {rules}")
             close = None
             if end_robot is not None:
                 from services.run_end import router_end  # the graph's modules: not for `vbt --help`
@@ -83,11 +101,11 @@ def cmd_router(args: argparse.Namespace) -> int:
         exit_with_parent(args.parent_pid)
     end_robot = None
     try:
+        acl = None
         if args.config:
-            from services.graph import load_graph  # as load_bus: not for `vbt --help`
-
             graph = load_graph(Path(args.config))
             bus, end_robot = graph.bus, (graph.robot if graph.end_with_referee else None)
+            acl = router_acl(graph)
         else:
             bus = BusConfig()
         bus = with_listen(bus, args.listen)
@@ -98,7 +116,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         print(f"vbt router: {error}", file=sys.stderr)
         return 2
     try:
-        main(bus, end_robot=end_robot)
+        main(bus, end_robot=end_robot, acl=acl)
     except BusError as error:
         print(f"vbt router: {error}", file=sys.stderr)
         return 1

@@ -36,16 +36,17 @@ from typing import IO, Any
 
 import numpy as np
 
+from services.access import with_run_credentials
 from services.graph import DEFAULT_GRAPH, SERVICES, GraphConfig, load_graph
 from services.safety_limits import waived as unsafe_waived
 from services.sensor import command_line_source
+from shared.access import SUPERVISOR_USER
 from shared.bus import (
     BusError,
     OpenCancelledError,
     RawSample,
     SessionWatcher,
     health_key,
-    input_problem,
     open_session,
     parse_data_key,
     query_all_health,
@@ -66,6 +67,7 @@ from shared.messages import (
     encode,
 )
 from shared.pipeline.config import with_port
+from shared.pipeline.trust import input_problem
 from shared.safety import SafetyMode
 
 BACKOFF_START_S = 0.5
@@ -395,6 +397,7 @@ class Supervisor:
         self.out.mkdir(parents=True, exist_ok=True)
         earlier = set(self.out.glob("*.mcap"))  # an earlier run's recording is not this run's report
         config = self.out / "graph.json"
+        self.graph = with_run_credentials(self.graph, self.out)  # before graph.json, which names it
         config.write_text(self.graph.to_json())
         for text in unsafe_waived(self.graph):
             _log(f"warning: unsafe_override: {text}")
@@ -412,7 +415,11 @@ class Supervisor:
                         raise _RouterDownError
             # wake: _on_signal notifies it, so a signal ends the wait for the bus at once.
             with open_session(
-                self.graph.bus, "tool", wake=self._wake, cancelled=lambda: self.stop_signal is not None
+                self.graph.bus,
+                "tool",
+                wake=self._wake,
+                cancelled=lambda: self.stop_signal is not None,
+                user=SUPERVISOR_USER,
             ) as session:
                 self.watch.sessions = SessionWatcher(session, self.graph.robot)
                 # Only the streams it reads (not the frames: 8 MB/s it has no use for).

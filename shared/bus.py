@@ -31,13 +31,15 @@ import threading
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar
 
 import msgpack
 import zenoh
 
+from shared.bus_security import security_config
+from shared.credentials import CredentialsError
 from shared.messages import (
     MAX_LOG_TEXT,
     Header,
@@ -50,7 +52,7 @@ from shared.messages import (
     encode,
 )
 from shared.pipeline.config import BusConfig, check_robot_name
-from shared.pipeline.node import FUTURE_TOLERANCE_NS, NS, StreamKind
+from shared.pipeline.node import NS, StreamKind
 
 KEY_ROOT = "vbt"
 ALIVE = "alive"  # the key segment of liveliness tokens (so no service may be called that)
@@ -176,7 +178,9 @@ def _timeout_ms(seconds: float) -> int:
     return -1 if seconds < 0 else round(seconds * 1000)
 
 
-def zenoh_config(bus: BusConfig, role: Role) -> zenoh.Config:
+def zenoh_config(
+    bus: BusConfig, role: Role, *, user: str | None = None, acl: dict[str, Any] | None = None
+) -> zenoh.Config:
     """The Zenoh configuration of a session in ``role``.
 
     - ``router``: router mode, listening on ``bus.router_listen`` (an endpoint in use fails at
@@ -191,6 +195,9 @@ def zenoh_config(bus: BusConfig, role: Role) -> zenoh.Config:
 
     Multicast scouting is off everywhere: sessions meet only where they are told to. The scouting
     delay is 0: without multicast it only made ``open`` wait half a second.
+
+    With ``bus.access_control`` a client authenticates as ``user`` and the router enforces ``acl``
+    (:func:`shared.bus_security.security_config`; CredentialsError when something is missing).
     """
     retry = {
         "period_init_ms": RETRY_PERIOD_INIT_MS,
@@ -215,6 +222,7 @@ def zenoh_config(bus: BusConfig, role: Role) -> zenoh.Config:
         config["listen"] = {"endpoints": listen, "timeout_ms": 0, "exit_on_failure": True}
     else:
         raise ValueError(f"a session's role is 'service', 'router' or 'tool', got {role!r}")
+    config |= security_config(bus, role == "router", user, acl)
     return zenoh.Config.from_json5(json.dumps(config))
 
 
@@ -284,18 +292,27 @@ def open_session(
     *,
     wake: threading.Condition | None = None,
     cancelled: Callable[[], bool] | None = None,
+    user: str | None = None,
+    acl: dict[str, Any] | None = None,
 ) -> Iterator[zenoh.Session]:
     """A Zenoh session for ``role`` (see :func:`zenoh_config`), closed on exit.
 
     Raises :class:`BusError` when the session cannot be opened (no router within the timeout, an
     endpoint in use). While it waits, a signal still interrupts it; with ``wake`` and
     ``cancelled`` another thread can give up the wait too: it notifies ``wake`` once
-    ``cancelled()`` is true, and :class:`OpenCancelledError` is raised.
+    ``cancelled()`` is true, and :class:`OpenCancelledError` is raised. ``user``: who the session
+    authenticates as under access control (a refused login is a BusError); ``acl``: the router's
+    rules.
     """
     try:
-        session = _open_interruptibly(zenoh_config(bus, role), wake, cancelled)
-    except zenoh.ZError as error:
+        config = zenoh_config(bus, role, user=user, acl=acl)
+    except CredentialsError as error:
         raise BusError(f"cannot join the bus as {describe_session(bus, role)}: {error}") from None
+    try:
+        session = _open_interruptibly(config, wake, cancelled)
+    except zenoh.ZError as error:
+        who = f" as user {user!r}" if user and bus.access_control else ""
+        raise BusError(f"cannot join the bus{who} as {describe_session(bus, role)}: {error}") from None
     try:
         yield session
     finally:
@@ -783,50 +800,6 @@ class AliveWatcher:
     def close(self) -> None:
         with contextlib.suppress(zenoh.ZError):
             self._subscriber.undeclare()
-
-
-def untrusted_sender(service: str, live: Mapping[str, int], header: Header) -> tuple[str, str] | None:
-    """Why a message said to be from ``service`` is not taken (reason, text), given the service's
-    live sessions (zid -> epoch); None if it comes from the one live session, in its epoch."""
-    if not live:
-        return "no_session", f"no live session of {service!r}: whom to trust is unknown"
-    if len(live) > 1:
-        return "sender", f"{len(live)} live sessions of {service!r}: whom to trust is unknown"
-    ((zid, epoch),) = live.items()
-    if header.sender != zid:
-        return "sender", f"sent by {header.sender[:32]!r}, not by {service!r} ({zid})"
-    if header.epoch != epoch:
-        return "epoch", f"epoch {header.epoch} of {service!r}, whose session's is {epoch}"
-    return None
-
-
-def input_problem(
-    service: str, live: Mapping[str, int], header: Header, now_ns: int
-) -> tuple[str, str] | None:
-    """Why an input said to be from ``service`` is refused (reason, text), or None: it comes from
-    the service's one live session, in its epoch, stamped at most FUTURE_TOLERANCE_NS ahead of
-    ``now_ns`` (the receiver's clock). What every executor's input and the supervisor check."""
-    why = untrusted_sender(service, live, header)
-    if why is None and header.stamp_ns > now_ns + FUTURE_TOLERANCE_NS:
-        why = "future_stamp", f"stamped {(header.stamp_ns - now_ns) / NS:.3g} s ahead of this clock"
-    return why
-
-
-class SequenceCheck:
-    """Per stream: the numbers of one sender's session must increase (a replay, or a message
-    overtaken by a later one, is refused). A new session or epoch starts afresh."""
-
-    def __init__(self) -> None:
-        self._last: dict[str, tuple[str, int, int]] = {}  # stream -> (sender, epoch, seq)
-
-    def problem(self, stream: str, header: Header) -> tuple[str, str] | None:
-        last = self._last.get(stream)
-        if last is not None and last[:2] == (header.sender, header.epoch) and header.seq <= last[2]:
-            return "sequence", f"number {header.seq} after {last[2]}: a replay or out of order"
-        return None
-
-    def admit(self, stream: str, header: Header) -> None:
-        self._last[stream] = (header.sender, header.epoch, header.seq)
 
 
 class SessionWatcher:

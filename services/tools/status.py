@@ -25,6 +25,7 @@ from typing import Any
 
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
 from services.resume import request_resume
+from shared.access import OPERATOR_USER, STATUS_USER
 from shared.bus import BusError, alive_services, open_session, query_all_health, request
 from shared.messages import Health
 from shared.pipeline.config import with_port
@@ -80,7 +81,7 @@ def _health_json(health: Health | None) -> dict[str, Any] | None:
 def collect_status(graph: GraphConfig, timeout_s: float = 1.0) -> dict[str, Any]:
     """What `vbt status --json` prints (BusError when the bus cannot be joined)."""
     check_router(graph)
-    with open_session(graph.bus, "tool") as session:
+    with open_session(graph.bus, "tool", user=STATUS_USER) as session:
         alive = alive_services(session, graph.robot, timeout_s)
         health = query_all_health(session, graph.robot, timeout_s)
     supervisor = health.pop(SUPERVISOR, None)
@@ -150,7 +151,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
     try:
         graph = _tool_graph(args.config, args.port)
         check_router(graph)
-        with open_session(graph.bus, "tool") as session:
+        with open_session(graph.bus, "tool", user=OPERATOR_USER) as session:
             robot, timeout = graph.robot, args.timeout
             answer = request_resume(lambda service, name: request(session, robot, service, name, timeout))
     except ValueError as error:

@@ -89,7 +89,6 @@ from shared.bus import (
     Publisher,
     RawSample,
     RawSubscriber,
-    SequenceCheck,
     SessionWatcher,
     Subscriber,
     alive_key,
@@ -99,7 +98,6 @@ from shared.bus import (
     describe_session,
     exit_watchdog,
     health_key,
-    input_problem,
     install_log_sink,
     log,
     open_session,
@@ -124,6 +122,7 @@ from shared.pipeline.config import BusConfig, check_robot_name
 from shared.pipeline.heartbeat import Heartbeat
 from shared.pipeline.node import NS, Emit, Node, handle_fault
 from shared.pipeline.priority import current_priority
+from shared.pipeline.trust import SequenceCheck, input_problem
 
 RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldest go
 # A recorder's loop wakes for a batch of samples, not for each (a wake-up per sample was a third of
@@ -273,7 +272,9 @@ class _Executor:
                     ).start()
                 self._heartbeat.write(ServiceState.STARTING.value, time.monotonic())
                 log(f"joining the bus as a {describe_session(self.bus, 'service')}")
-                with open_session(self.bus, "service", wake=self.cond, cancelled=self._stop_requested) as s:
+                with open_session(
+                    self.bus, "service", wake=self.cond, cancelled=self._stop_requested, user=self.service
+                ) as s:
                     try:
                         self._serve(s, on_ready)
                     finally:
