@@ -5,7 +5,7 @@ panel).
 - ``/<robot>/stop`` and ``/<robot>/resume``: a request is JSON (``{}``), the response JSON
   ``{"success": bool, "message": str}``, the same answer `vbt resume` prints. Each call goes
   through :func:`services.tools.operator.operator_request` on a session of the live view's own,
-  opened as `vbt resume` opens one (``open_session(graph.bus, "tool")``), so that the router's
+  opened as `vbt resume` opens one (as the ``operator`` user), so that the router's
   access control applies to it as to `vbt resume`. A call that cannot reach the controller fails
   with the reason, and the arm is left as it is (stopped, if it was).
 - Parameters: every value of the graph file, flattened to ``section.key`` (``controller.rate_hz``),
@@ -72,11 +72,12 @@ class SessionOperator:
 
     def __call__(self, name: str) -> Any:
         from services.tools.operator import operator_request
+        from shared.access import OPERATOR_USER
         from shared.bus import open_session
 
         with self._lock:  # one call at a time: the controller answers them in turn anyway
             if self._session is None:
-                self._context = open_session(self.bus, "tool")
+                self._context = open_session(self.bus, "tool", user=OPERATOR_USER)  # as vbt resume
                 self._session = self._context.__enter__()
             return operator_request(self._session, self.robot, name, self.timeout_s)
 

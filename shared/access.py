@@ -37,6 +37,7 @@ TOOL_USERS = (SUPERVISOR_USER, STATUS_USER, OPERATOR_USER, REPLAY_USER)
 # operator asks the third.
 COMMAND_STREAMS = ("controller/twist", "controller/safety")
 RESUME_REQUEST = "resume"
+STOP_REQUEST = "stop"  # an operator's stop: the safe direction, asked by the same user
 
 # What the supervisor subscribes to and asks (services.supervisor.WATCHED and its report request).
 SUPERVISOR_STREAMS = ("controller/twist", "controller/safety", "referee/status", "referee/report")
@@ -92,7 +93,8 @@ def grants_for(robot: str, wiring: Mapping[str, ServiceWiring]) -> dict[str, Gra
         ask={f"{p}/*/health", *(f"{p}/{r}" for r in SUPERVISOR_REQUESTS)},
     )
     grants[STATUS_USER] = Grants(ask={f"{p}/*/health"})
-    grants[OPERATOR_USER] = Grants(ask={f"{p}/*/health", f"{p}/*/{RESUME_REQUEST}"})
+    # ... and the operator's stop (services/tools/operator.py: the bridge's and the controller's).
+    grants[OPERATOR_USER] = Grants(ask={f"{p}/*/health", f"{p}/*/{RESUME_REQUEST}", f"{p}/*/{STOP_REQUEST}"})
     grants[REPLAY_USER] = Grants(
         put={f"{p}/**"},
         deny_put={*(f"{p}/{s}" for s in COMMAND_STREAMS), f"{p}/*/{RESUME_REQUEST}"},
