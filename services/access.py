@@ -10,6 +10,9 @@ the graph's ``bus.credentials`` (or ``VBT_CREDENTIALS``). The passwords are neve
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -73,6 +76,62 @@ def with_run_credentials(graph: GraphConfig, out: Path) -> GraphConfig:
     path = write_credentials(out / "credentials", users(graph.nodes), overwrite=True).resolve()
     data = graph.model_dump(mode="json")
     data["bus"]["credentials"] = str(path)
+    return type(graph).model_validate(data)
+
+
+def _live_dir() -> Path:
+    return Path(os.environ.get("VBT_CACHE_DIR") or "~/.cache/vbt-mpc").expanduser() / "live"
+
+
+def live_pointer(graph: GraphConfig) -> Path:
+    """Where `vbt up` says which credentials its run uses, for the tools of the same user (`vbt
+    status`, `vbt resume` in another terminal): one file per robot and router endpoint."""
+    endpoint = (graph.bus.connect or graph.bus.router_listen or ["peer"])[0]
+    name = "".join(c if c.isalnum() or c in "-_." else "_" for c in f"{graph.robot}@{endpoint}")
+    return _live_dir() / name
+
+
+def register_live_run(graph: GraphConfig) -> Path | None:
+    """Name this run's credentials file in :func:`live_pointer` (mode 0600 in a 0700 folder), or
+    None where the run has no credentials file of its own to share."""
+    credentials = credentials_path(graph.bus.credentials)
+    if not graph.bus.access_control or graph.bus.tls is not None or credentials is None:
+        return None
+    pointer = live_pointer(graph)
+    text = json.dumps({"credentials": str(credentials.resolve()), "pid": os.getpid()})
+    try:
+        pointer.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        fd = os.open(pointer, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+    except OSError:  # an unwritable cache: the tools then need --config DIR/graph.json
+        return None
+    return pointer
+
+
+def unregister_live_run(pointer: Path | None) -> None:
+    if pointer is None:
+        return
+    with contextlib.suppress(OSError, ValueError):
+        if json.loads(pointer.read_text()).get("pid") == os.getpid():  # not a newer run's
+            pointer.unlink()
+
+
+def with_live_credentials(graph: GraphConfig) -> GraphConfig:
+    """A tool's graph with the credentials of the live `vbt up` run on the same robot and router
+    (its :func:`live_pointer`), where the graph names none and ``VBT_CREDENTIALS`` is unset; the
+    graph itself otherwise (a session without credentials is then refused at open, as it should)."""
+    bus = graph.bus
+    if not bus.access_control or bus.tls is not None or credentials_path(bus.credentials) is not None:
+        return graph
+    try:
+        found = json.loads(live_pointer(graph).read_text())
+        credentials, pid = str(found["credentials"]), int(found["pid"])
+        os.kill(pid, 0)  # that run is still alive
+    except (OSError, ValueError, KeyError, TypeError):
+        return graph
+    data = graph.model_dump(mode="json")
+    data["bus"]["credentials"] = credentials
     return type(graph).model_validate(data)
 
 

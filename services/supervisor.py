@@ -36,7 +36,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from services.access import with_run_credentials
+from services.access import register_live_run, unregister_live_run, with_run_credentials
 from services.graph import DEFAULT_GRAPH, SERVICES, GraphConfig, load_graph
 from services.safety_limits import waived as unsafe_waived
 from services.sensor import command_line_source
@@ -399,6 +399,7 @@ class Supervisor:
         config = self.out / "graph.json"
         self.graph = with_run_credentials(self.graph, self.out)  # before graph.json, which names it
         config.write_text(self.graph.to_json())
+        live = register_live_run(self.graph)  # `vbt status` in another terminal finds this run
         for text in unsafe_waived(self.graph):
             _log(f"warning: unsafe_override: {text}")
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -455,6 +456,7 @@ class Supervisor:
             code = 1
         finally:
             self._stop_all(include_router=True)
+            unregister_live_run(live)
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
         summary = self.summary()

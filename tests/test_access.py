@@ -406,3 +406,29 @@ def test_vbt_router_without_credentials_exits_1_naming_the_fix(
     path.write_text(graph.to_json())
     assert vbt(["router", "--config", str(path)]) == 1
     assert "vbt credentials create" in capsys.readouterr().err
+
+
+def test_tools_find_the_live_runs_credentials(tmp_path: Path, monkeypatch: Any) -> None:
+    """`vbt status` in another terminal reaches a `vbt up` run under access control: the run names
+    its credentials in a private pointer for its robot and router, which a tool takes where it is
+    given none, only while that run is alive, and which goes with the run."""
+    from services.access import register_live_run, unregister_live_run, with_live_credentials
+
+    monkeypatch.setenv("VBT_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("VBT_CREDENTIALS", raising=False)
+    tool = load_graph(FEATURE_GRAPH)
+    assert with_live_credentials(tool).bus.credentials == tool.bus.credentials  # no run: unchanged
+    run = with_run_credentials(tool, tmp_path / "run")
+    pointer = register_live_run(run)
+    assert pointer is not None and stat.S_IMODE(pointer.stat().st_mode) == 0o600
+    assert stat.S_IMODE(pointer.parent.stat().st_mode) == 0o700
+    assert with_live_credentials(tool).bus.credentials == run.bus.credentials
+    other = GraphConfig.model_validate({**tool.model_dump(mode="json"), "robot": "another"})
+    assert with_live_credentials(other).bus.credentials == other.bus.credentials  # another robot's
+    pointer.write_text(pointer.read_text().replace(f'"pid": {__import__("os").getpid()}', '"pid": 999999999'))
+    assert with_live_credentials(tool).bus.credentials == tool.bus.credentials  # a dead run's: ignored
+    unregister_live_run(pointer)
+    assert pointer.exists()  # not this process's run any more: left alone
+    pointer = register_live_run(run)
+    unregister_live_run(pointer)
+    assert not pointer.exists()

@@ -23,6 +23,7 @@ import socket
 import sys
 from typing import Any
 
+from services.access import with_live_credentials
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
 from services.resume import request_resume
 from shared.access import OPERATOR_USER, STATUS_USER
@@ -41,7 +42,8 @@ def _tool_graph(path: str | None, port: int | None = None) -> GraphConfig:
     if port is not None:
         data["bus"] = with_port(graph.bus, port).model_dump()
     data["bus"]["connect_timeout_s"] = TOOL_TIMEOUT_S  # a tool does not wait for a router forever
-    return GraphConfig.model_validate(data)
+    # The credentials of the `vbt up` run on this robot and router, where none are given.
+    return with_live_credentials(GraphConfig.model_validate(data))
 
 
 class NotUpError(BusError):
