@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from shared.access import ServiceWiring, SubjectKind, acl_config, users
+from shared.access import ROS2_SERVICE, Ros2Keys, ServiceWiring, SubjectKind, acl_config, users
 from shared.credentials import credentials_path, write_credentials
 
 if TYPE_CHECKING:
@@ -44,7 +44,22 @@ def router_acl(graph: GraphConfig) -> dict[str, Any] | None:
     if not graph.bus.access_control:
         return None
     kind: SubjectKind = "cert_common_names" if graph.bus.tls is not None else "usernames"
-    return acl_config(graph.robot, graph_wiring(graph), kind)
+    return acl_config(graph.robot, graph_wiring(graph), kind, ros2_keys(graph))
+
+
+def ros2_keys(graph: GraphConfig) -> Ros2Keys | None:
+    """The ROS 2 keys of the graph's ros2 service, None where the graph has none."""
+    if ROS2_SERVICE not in graph.nodes:
+        return None
+    from services.ros2 import access_keys
+
+    keys = access_keys(graph)
+    return Ros2Keys(
+        topics=tuple(keys["put"]),
+        services=tuple(keys["queryable"]),
+        liveliness=tuple(keys["liveliness"]),
+        asks=tuple(keys["query"]),
+    )
 
 
 def resolve_bus_paths(data: dict[str, Any], base: Path) -> None:

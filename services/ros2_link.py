@@ -29,6 +29,7 @@ from typing import Any
 
 import zenoh
 
+from shared.access import ROS2_SERVICE
 from shared.bus import STREAM_QOS, BusError, log, open_session, query_all_health
 from shared.pipeline.config import BusConfig
 from shared.pipeline.node import StreamKind
@@ -110,7 +111,7 @@ class ZenohRos2Link:
     # --- what the node calls --------------------------------------------------------------------
 
     def open(self) -> None:
-        self.session = self._stack.enter_context(open_session(self.bus, "service"))
+        self.session = self._stack.enter_context(open_session(self.bus, "service", user=ROS2_SERVICE))
         self.zid = str(self.session.info.zid())
         node = self._entity(0, wire.EntityKind.NODE, None)
         self._declared.append(self.session.liveliness().declare_token(node.token()))

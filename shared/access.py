@@ -16,6 +16,12 @@ allowed exactly:
 - ``replay`` (`vbt replay`): put on the robot's keys but never the command keys (twist, safety,
   resume), whatever its options.
 
+A graph with the ``ros2`` service (:class:`Ros2Keys`) adds ROS 2's keys: the service puts its
+topics, declares its tokens in rmw_zenoh's liveliness space and answers its stop and resume
+services, which it forwards to the graph as the operator does; only ``operator`` may call those
+services (a ROS 2 machine's router authenticates as it), and it may see the topics and join the
+ROS 2 graph's liveliness space.
+
 A subject is named by username (password authentication, :mod:`shared.credentials`) or, on a
 network with mTLS, by its certificate's common name (the same names). Pure: the config is a dict
 for the router's ``access_control`` key.
@@ -45,6 +51,19 @@ SUPERVISOR_REQUESTS = ("referee/metrics",)
 REFEREE_REPORT = "referee/report"
 
 SubjectKind = Literal["usernames", "cert_common_names"]
+ROS2_SERVICE = "ros2"
+
+
+@dataclass(frozen=True)
+class Ros2Keys:
+    """The ROS 2 keys of a graph's ros2 service (``services.ros2.access_keys``): its topics'
+    data keys, its services' keys, rmw_zenoh's liveliness space of its domain, and the graph's
+    request keys it asks (the operator's stop and resume, every health)."""
+
+    topics: tuple[str, ...]
+    services: tuple[str, ...]
+    liveliness: tuple[str, ...]
+    asks: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -65,6 +84,7 @@ class Grants:
     answer: set[str] = field(default_factory=set)  # it declares queryables and replies
     ask: set[str] = field(default_factory=set)  # it queries and is sent the replies
     token: set[str] = field(default_factory=set)  # its own liveliness tokens
+    watch: set[str] = field(default_factory=set)  # others' tokens it watches, beyond the robot's
     deny_put: set[str] = field(default_factory=set)  # never, whatever else allows it
 
 
@@ -72,8 +92,11 @@ def _prefix(robot: str) -> str:
     return f"vbt/{robot}"
 
 
-def grants_for(robot: str, wiring: Mapping[str, ServiceWiring]) -> dict[str, Grants]:
-    """Every subject's grants for a graph of ``wiring`` (service -> what it reads)."""
+def grants_for(
+    robot: str, wiring: Mapping[str, ServiceWiring], ros2: Ros2Keys | None = None
+) -> dict[str, Grants]:
+    """Every subject's grants for a graph of ``wiring`` (service -> what it reads), with the ros2
+    service's keys where the graph has it."""
     p = _prefix(robot)
     grants: dict[str, Grants] = {}
     for service, wired in wiring.items():
@@ -99,7 +122,26 @@ def grants_for(robot: str, wiring: Mapping[str, ServiceWiring]) -> dict[str, Gra
         put={f"{p}/**"},
         deny_put={*(f"{p}/{s}" for s in COMMAND_STREAMS), f"{p}/*/{RESUME_REQUEST}"},
     )
+    if ros2 is not None and ROS2_SERVICE in grants:
+        add_ros2(grants, ros2)
     return grants
+
+
+def add_ros2(grants: dict[str, Grants], keys: Ros2Keys) -> None:
+    """The ros2 service speaks ROS 2 on its own keys and asks the graph what an operator asks: it
+    is the operator's proxy, so only the operator may call its services."""
+    service = grants[ROS2_SERVICE]
+    service.put |= set(keys.topics)
+    service.answer |= set(keys.services)
+    service.ask |= set(keys.asks)
+    service.token |= set(keys.liveliness)
+    service.watch |= set(keys.liveliness)
+    operator = grants[OPERATOR_USER]
+    operator.receive |= set(keys.topics)
+    operator.ask |= set(keys.services)
+    # A ROS 2 node announces itself and its endpoints, and discovers the graph, by tokens.
+    operator.token |= set(keys.liveliness)
+    operator.watch |= set(keys.liveliness)
 
 
 def _rule(
@@ -115,16 +157,21 @@ def _rule(
 
 
 def acl_config(
-    robot: str, wiring: Mapping[str, ServiceWiring], subject_kind: SubjectKind = "usernames"
+    robot: str,
+    wiring: Mapping[str, ServiceWiring],
+    subject_kind: SubjectKind = "usernames",
+    ros2: Ros2Keys | None = None,
 ) -> dict[str, Any]:
     """The router's ``access_control`` config for the graph: default deny, one subject per user
-    (named by ``subject_kind``), one policy each."""
+    (named by ``subject_kind``), one policy each; ``ros2``: the ros2 service's keys."""
     alive = {f"{_prefix(robot)}/alive/**"}
+    # Declarations carry no data: everyone is told of the robot's subscribers and queryables.
+    interest = {f"{_prefix(robot)}/**", *(() if ros2 is None else (*ros2.topics, *ros2.services))}
     health_all = f"{_prefix(robot)}/*/health"
     rules: list[dict] = []
     subjects: list[dict] = []
     policies: list[dict] = []
-    for user, g in grants_for(robot, wiring).items():
+    for user, g in grants_for(robot, wiring, ros2).items():
         ids: list[str] = []
 
         def add(
@@ -153,11 +200,11 @@ def acl_config(
         add("replies", ["egress"], ["reply"], g.ask)
         add("token", ["ingress"], ["liveliness_token"], g.token)
         # Everyone may watch the robot's liveliness tokens (who is up: no data, no command).
-        add("watch", ["ingress"], ["declare_liveliness_subscriber", "liveliness_query"], alive)
-        add("alive", ["egress"], ["liveliness_token", "reply"], alive)
+        add("watch", ["ingress"], ["declare_liveliness_subscriber", "liveliness_query"], alive | g.watch)
+        add("alive", ["egress"], ["liveliness_token", "reply"], alive | g.watch)
         # Publishers send only where the router has told them of a matching subscriber (and
         # queriers of a queryable): those declarations go out to everyone; they carry no data.
-        add("interest", ["egress"], ["declare_subscriber", "declare_queryable"], {f"{_prefix(robot)}/**"})
+        add("interest", ["egress"], ["declare_subscriber", "declare_queryable"], interest)
         add("deny-put", ["ingress", "egress"], ["put", "delete"], g.deny_put, permission="deny")
         subjects.append({"id": user, subject_kind: [user]})
         policies.append({"id": user, "subjects": [user], "rules": ids})

@@ -24,7 +24,7 @@ from tests.helpers import free_port, wait_until
 from vbt_config import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = ("sim.toml", "sim-features.toml", "compose.toml", "real-robot.toml")
+SHIPPED = ("sim.toml", "sim-features.toml", "compose.toml", "real-robot.toml", "ros2.toml")
 
 
 def _graph(tmp_path: Path, **bus: Any) -> GraphConfig:
@@ -77,6 +77,22 @@ def test_only_the_controller_puts_commands_and_only_the_operator_resumes() -> No
     acl = router_acl(graph)
     assert acl is not None and acl["default_permission"] == "deny"
     assert {s["id"] for s in acl["subjects"]} == set(users(graph.nodes))
+
+
+def test_only_the_operator_calls_the_ros2_services_and_only_ros2_puts_its_topics() -> None:
+    from services.access import ros2_keys
+
+    graph = load_graph(CONFIG_DIR / "ros2.toml")
+    keys = ros2_keys(graph)
+    assert keys is not None and keys.services and keys.topics
+    grants = grants_for(graph.robot, graph_wiring(graph), keys)
+    for user, g in grants.items():
+        assert bool(g.ask & set(keys.services)) == (user == OPERATOR_USER), user
+        assert bool(g.put & set(keys.topics)) == (user == "ros2"), user
+        # The ros2 service forwards the operator's requests: it alone beside the operator asks them.
+        asks_resume = any(k.endswith("/resume") for k in g.ask)
+        assert asks_resume == (user in (OPERATOR_USER, "ros2")), user
+    assert ros2_keys(load_graph(CONFIG_DIR / "sim.toml")) is None
 
 
 @pytest.mark.parametrize("name", SHIPPED)

@@ -431,6 +431,53 @@ def test_a_plain_zenoh_client_calling_stop_stops_the_arm(
     assert ros2_node.link.counts.refused == {"stop": 0, "resume": 1}
 
 
+def test_under_access_control_only_the_operator_sees_the_topics_and_calls_the_services(
+    robot: str, tmp_path: Any
+) -> None:
+    from services.access import router_acl
+    from shared.access import OPERATOR_USER, STATUS_USER, users
+    from shared.bus import open_session
+    from shared.credentials import write_credentials
+    from tests.helpers import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    plain = BusConfig(connect=[endpoint], router_listen=[endpoint], connect_timeout_s=5.0)
+    graph = ros2_graph(robot, plain, base=FEATURE_GRAPH.name).with_changes(scenario="straight-edge")
+    credentials = write_credentials(tmp_path / "credentials", users(graph.nodes))
+    data = graph.model_dump(mode="json")
+    data["bus"] |= {"access_control": True, "credentials": str(credentials)}
+    graph = GraphConfig.model_validate(data)
+    bus = graph.bus
+    keys = access_keys(graph)
+    joint_states = next(k for k in keys["put"] if "/joint_states/" in k)
+    with (
+        open_session(bus, "router", acl=router_acl(graph)),
+        open_session(bus, "tool", user=OPERATOR_USER) as operator,
+        open_session(bus, "tool", user=STATUS_USER) as status,
+    ):
+        seen = {OPERATOR_USER: Received(operator, joint_states), STATUS_USER: Received(status, joint_states)}
+        nodes = [build_node(n, graph) for n in graph.nodes]
+        ros2_node = nodes[graph.nodes.index("ros2")]
+        bridge = nodes[graph.nodes.index("bridge")]
+        with running(nodes, robot, bus, graph.nodes, operator):
+            # The ros2 service joined as itself, published, and its topics reach the operator.
+            assert wait_until(lambda: len(seen[OPERATOR_USER].on(joint_states)) > 5, 60.0), "no joint states"
+            tokens = [
+                str(r.ok.key_expr)
+                for r in operator.liveliness().get(f"{wire.ADMIN_SPACE}/0/**", timeout=2.0)
+                if r.ok
+            ]
+            assert any("/SS/" in t for t in tokens), tokens  # its service servers
+            stop_key = ros2_node.link.service_keys["stop"]
+            # Anyone but the operator: its subscription and its call go nowhere.
+            assert seen[STATUS_USER].on(joint_states) == []
+            assert list(status.get(stop_key, timeout=1.0)) == []
+            assert not bridge.latch.latched and ros2_node.link.counts.requests["stop"] == 0
+            ok, response = call_trigger(operator, stop_key, 1)
+            assert ok and response.success, response
+            assert bridge.latch.latched
+
+
 def test_a_one_process_trial_refuses_the_ros2_service(robot: str) -> None:
     from services.tools.run import SimTrial
 
