@@ -18,6 +18,7 @@ from services.cli import main as vbt
 from services.graph import FEATURE_GRAPH, GraphConfig, load_graph
 from shared.access import OPERATOR_USER, REPLAY_USER, STATUS_USER, grants_for, users
 from shared.bus import BusError, data_key, open_session, request_key
+from shared.bus.security import security_config
 from shared.credentials import CredentialsError, password_of, read_credentials, write_credentials
 from shared.pipeline.config import BusConfig
 from tests.helpers import free_port, wait_until
@@ -388,8 +389,6 @@ def test_feature_graph_wiring() -> None:
 
 
 def test_security_config_of_clients_and_router(tmp_path: Path, monkeypatch: Any) -> None:
-    from shared.bus_security import security_config
-
     monkeypatch.delenv("VBT_CREDENTIALS", raising=False)
     assert security_config(BusConfig(), router=False, user=None) == {}  # access control off
     graph = _graph(tmp_path)

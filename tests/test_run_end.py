@@ -16,6 +16,7 @@ import zenoh
 from services import run_end
 from services.run_end import ReportWatch, router_end, verdict_code, watch_for_end
 from shared.bus import Publisher, RawSample, data_key
+from shared.bus import logs as bus_logs
 from shared.messages import Header, TrialReport, encode
 from shared.pipeline.config import BusConfig
 from shared.pipeline.heartbeat import Heartbeat
@@ -138,11 +139,9 @@ def test_a_service_writes_its_heartbeat_while_it_runs(
 
 
 def test_the_referees_verdict_survives_the_exit_watchdog(monkeypatch: pytest.MonkeyPatch) -> None:
-    from shared import bus as bus_module
-
     statuses = []
-    monkeypatch.setattr(run_end, "signal_self", lambda: statuses.append(bus_module._exit_status))
-    monkeypatch.setattr(bus_module, "_exit_status", 0)
+    monkeypatch.setattr(run_end, "signal_self", lambda: statuses.append(bus_logs._exit_status))
+    monkeypatch.setattr(bus_logs, "_exit_status", 0)
     with ExitStack() as stack:
         monkeypatch.setattr(run_end, "open_session", lambda bus, role, **options: _NullSession())
         monkeypatch.setattr(run_end, "subscribe_robot", lambda *a, **k: _NullSubscriber())
