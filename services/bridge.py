@@ -8,7 +8,8 @@ service up) it holds the arm still.
 
 The arm is ``arm`` (:data:`ARMS`): "sim", the simulated Gen3, or "kortex", a real Gen3 through
 Kinova's Kortex API (``[bridge.kortex]``, shared/devices/kortex.py; ``client = "fake"`` puts the
-simulated Gen3 of shared/sim/fake_kortex.py behind the same code). An arm that loses its
+simulated Gen3 of shared/sim/fake_kortex.py behind the same code, ``"fake_process"`` that Gen3 as a
+process of its own, reached over a socket). An arm that loses its
 connection or stalls is stopped, the bridge's health turns DEGRADED with what happened, no joint
 state is published (there is none), and it reconnects every ``reconnect_s``; once back it holds
 still until the next twist command. A twist the arm refuses (its workspace box, its joint
@@ -43,6 +44,7 @@ from shared.command_gate import CommandGate, Latch, LatchReason
 from shared.controllers.base import TwistBounds
 from shared.devices.arm import Arm, ArmConnectionError, ArmError
 from shared.devices.kortex import KortexConfig
+from shared.devices.kortex_socket import socket_kortex_api
 from shared.messages import (
     AppliedReason,
     AppliedTwist,
@@ -415,16 +417,13 @@ def sim_arm(graph: GraphConfig) -> Arm:
     return SimulatedGen3(SimulatedArm(kinematics, start.q, config))
 
 
-# Where the fake Kortex Gen3 starts without a [simulation] (a run of a real-robot graph without the
-# robot): a bent posture with the sensor pointing down, inside the default workspace box.
-FAKE_HOME_Q_DEG = (0.0, 20.0, 180.0, -100.0, 0.0, -60.0, 90.0)
-
-
 def kortex_arm(graph: GraphConfig) -> Arm:
     """A Gen3 through the Kortex API: Kinova's (checked now, so that a missing package is one
-    clear line before the bus is even joined) or, with ``client = "fake"``, the fake one, at the
-    trial's start if the graph has a [simulation], on the bridge's own clock (simulated time
-    in `vbt run`, the wall clock over Zenoh)."""
+    clear line before the bus is even joined); with ``client = "fake_process"``, the fake Gen3
+    process at ``address:port`` over a socket (its own clock and timeouts, as a robot's); or,
+    with ``client = "fake"``, the fake one in this process, at the trial's start if the graph has
+    a [simulation], on the bridge's own clock (simulated time in `vbt run`, the wall clock over
+    Zenoh)."""
     from services.safety_limits import task_bounds
     from shared.devices.kortex import KortexArm, load_kortex_api
 
@@ -432,7 +431,9 @@ def kortex_arm(graph: GraphConfig) -> Arm:
     if k.client == "kortex_api":
         load_kortex_api()  # KortexUnavailableError (a ValueError: `vbt service` exits 2)
         return KortexArm(k, task_bounds(graph), load_kortex_api)
-    from shared.sim.fake_kortex import FakeGen3
+    if k.client == "fake_process":
+        return KortexArm(k, task_bounds(graph), lambda: socket_kortex_api(k.connect_timeout_s))
+    from shared.sim.fake_kortex import FAKE_HOME_Q_DEG, FakeGen3
 
     q0 = np.radians(FAKE_HOME_Q_DEG)
     if graph.simulation is not None:

@@ -17,7 +17,7 @@ import pytest
 import zenoh
 from pydantic import ValidationError
 
-from services.bridge import FAKE_HOME_Q_DEG, BridgeConfig, BridgeNode
+from services.bridge import BridgeConfig, BridgeNode
 from services.graph import FEATURE_GRAPH, GraphConfig, build_node, load_graph
 from shared.bus import query_health
 from shared.devices.arm import ArmConnectionError
@@ -29,6 +29,7 @@ from shared.devices.kortex import (
     tool_twist_to_kortex,
     tool_twist_to_sensor,
 )
+from shared.devices.kortex_socket import CARTESIAN_REFERENCE_FRAME_TOOL, SINGLE_LEVEL_SERVOING
 from shared.kinematics import Gen3Kinematics, Gen3Parameters, rotation_vector
 from shared.messages import (
     AppliedReason,
@@ -43,7 +44,7 @@ from shared.messages import (
 from shared.pipeline.config import BusConfig
 from shared.pipeline.node import NS, Emit
 from shared.safety import SafetyMode, StopReason
-from shared.sim.fake_kortex import CARTESIAN_REFERENCE_FRAME_TOOL, SINGLE_LEVEL_SERVOING, FakeGen3
+from shared.sim.fake_kortex import FAKE_HOME_Q_DEG, FakeGen3
 from tests.helpers import running, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]

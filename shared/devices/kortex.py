@@ -6,8 +6,9 @@
   RouterClient, a session (SessionManager.CreateSession with the session and connection
   inactivity timeouts, which the API takes in ms), a BaseClient and a BaseCyclicClient; then
   SINGLE_LEVEL_SERVOING (high-level twist commands) and a Base.Stop(), so a fresh connection
-  never moves by itself. Every call carries RouterClientSendOptions with ``rpc_timeout_s``: a
-  robot that stops answering is a timeout, not a hung bridge.
+  never moves by itself. Every call carries RouterClientSendOptions with ``rpc_timeout_s``
+  (CreateSession ``connect_timeout_s``): a robot that stops answering is a timeout, not a hung
+  bridge, and the bridge's stop path waits at most that long on it.
 - **Twists** (``send_twist``): the controller's twist of the sensor camera frame C, in C
   [m/s, rad/s], clamped to the twist bounds, checked against the workspace box and the joint
   limits over a short look-ahead, turned into the twist of the Gen3's tool frame T in T
@@ -26,7 +27,9 @@
   silent stops by itself.
 
 The API comes through a factory (``api_factory``: :func:`load_kortex_api` on a robot, the fake
-of ``shared.sim.fake_kortex`` in tests and in runs without one), so the same code runs on both.
+of ``shared.sim.fake_kortex`` in tests and in runs without one, or
+:func:`~shared.devices.kortex_socket.socket_kortex_api` to reach that fake run as a process of its
+own), so the same code runs on all three.
 
 Frames (``docs/design.md``, "Frames and units"): B the base, F the flange (frame 7 of the DH
 chain), T the Gen3's tool frame (the robot's tool configuration: ``tool_in_flange`` = T_FT, the
@@ -197,8 +200,10 @@ def _deg(values: np.ndarray) -> Vector7:
 class KortexConfig(Strict):
     """``[bridge.kortex]``: how the bridge reaches the Gen3 and the limits it keeps it in."""
 
-    # "kortex_api": Kinova's package (a robot); "fake": shared.sim.fake_kortex's simulated Gen3.
-    client: Literal["kortex_api", "fake"] = "kortex_api"
+    # "kortex_api": Kinova's package (a robot); "fake": shared.sim.fake_kortex's simulated Gen3 in
+    # this process; "fake_process": that Gen3 run as a process of its own
+    # (shared.sim.fake_kortex_server) at address:port, over shared.devices.kortex_socket.
+    client: Literal["kortex_api", "fake", "fake_process"] = "kortex_api"
     address: str = "192.168.1.10"  # the Gen3's factory address
     port: int = Field(KORTEX_TCP_PORT, ge=1, le=65535)
     username: str = Field("admin", min_length=1, max_length=64)
@@ -209,6 +214,9 @@ class KortexConfig(Strict):
     # The robot stops a client silent this long: the backstop if this process dies.
     connection_inactivity_timeout_s: float = Field(1.0, ge=0.1, le=60.0)
     rpc_timeout_s: float = Field(0.1, gt=0.0, le=10.0)  # each call's RouterClientSendOptions.timeout_ms
+    # The connect's and CreateSession's (the arm is stopped meanwhile; opening a session may take
+    # a robot longer than answering a call).
+    connect_timeout_s: float = Field(2.0, gt=0.0, le=10.0)
     stall_s: float = Field(0.1, gt=0.0, le=5.0)  # positions frozen this long while moving: stalled
     # Frames: T_FT, the robot's tool configuration (identity if left at zero), and T_TC.
     tool_in_flange: Matrix4 = _IDENTITY4
@@ -312,6 +320,7 @@ class KortexArm(Arm):
         self._max_v = config.max_tool_speed_mps
         self._max_w = math.radians(config.max_tool_angular_speed_deg_s)
         self._timeout_ms = max(1, round(config.rpc_timeout_s * 1000.0))
+        self._connect_timeout_ms = max(1, round(config.connect_timeout_s * 1000.0))
         # connection
         self._api: KortexApi | None = None
         self._transport: Any = None
@@ -350,7 +359,7 @@ class KortexArm(Arm):
             info.session_inactivity_timeout = round(c.session_inactivity_timeout_s * 1000.0)  # [ms]
             info.connection_inactivity_timeout = round(c.connection_inactivity_timeout_s * 1000.0)  # [ms]
             self._session = api.SessionManager(router)
-            self._session.CreateSession(info)
+            self._session.CreateSession(info, options=self._options(self._connect_timeout_ms))
             self._base = api.BaseClient(router)
             self._cyclic = api.BaseCyclicClient(router)
             mode = api.Base_pb2.ServoingModeInformation()
@@ -405,10 +414,10 @@ class KortexArm(Arm):
         # Called on the API's thread: only a thread-safe append.
         self.router_errors.append(f"router: {error}"[:300])
 
-    def _options(self) -> Any:
+    def _options(self, timeout_ms: int | None = None) -> Any:
         assert self._api is not None
         options = self._api.RouterClientSendOptions()
-        options.timeout_ms = self._timeout_ms
+        options.timeout_ms = self._timeout_ms if timeout_ms is None else timeout_ms
         return options
 
     def _fail(self, what: str, error: BaseException | str) -> ArmConnectionError:

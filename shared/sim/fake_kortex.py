@@ -6,12 +6,17 @@ Kortex twist command in CARTESIAN_REFERENCE_FRAME_TOOL (m/s, deg/s) is exactly t
 simulated arm holds. ``FakeGen3.api()`` gives the subset of ``kortex_api`` that
 :class:`~shared.devices.kortex.KortexArm` uses, under the same names and call signatures
 (TCPTransport, RouterClient, RouterClientSendOptions, SessionManager, BaseClient,
-BaseCyclicClient, Base_pb2, Session_pb2), so the robot-side code runs on it unchanged.
+BaseCyclicClient, Base_pb2, Session_pb2), so the robot-side code runs on it unchanged; the
+messages are those of ``shared.devices.kortex_socket``, whose socket reaches the same robot run
+as a process of its own (``shared.sim.fake_kortex_server``).
 
 What it does like the robot: it reports actuator positions in degrees in [0, 360) and velocities
-in deg/s; a session needs the right credentials; twists need SINGLE_LEVEL_SERVOING; a client
-silent for the session's connection inactivity timeout has its session closed and the arm
-stopped (the robot's own backstop). What it adds for tests: every call is recorded
+in deg/s; a session needs the right credentials; twists need SINGLE_LEVEL_SERVOING. Its own
+backstop, the session's two inactivity timeouts (the ones CreateSession asks for, the robot's
+defaults where it asks 0 ms): a client that sent nothing at all (no call, no KeepAlive) for the
+connection inactivity timeout, or nothing but KeepAlives for the session inactivity timeout, has
+its session closed and the arm stopped (``inactivity_stops``, ``last_inactivity``). What it adds
+for tests: every call is recorded
 (:class:`FakeCall`, with its outcome); a call can be made to fail (``fail``), the feedback to
 freeze or every call to hang past its timeout (``stall``), and the network to drop
 (``drop_connection``) and come back (``restore_connection``).
@@ -24,80 +29,40 @@ the arm is integrated up to it at every call. A hanging call waits its timeout w
 from __future__ import annotations
 
 import copy
+import math
 import time
+from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from types import SimpleNamespace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from shared.devices.kortex import KORTEX_TCP_PORT, KortexApi
+from shared.devices.kortex_socket import (
+    BASE_PB2,
+    CARTESIAN_REFERENCE_FRAME_TOOL,
+    SESSION_PB2,
+    SINGLE_LEVEL_SERVOING,
+    ActuatorFeedback,
+    CreateSessionInfo,
+    Feedback,
+    KortexServerError,
+    RouterClientSendOptions,
+    ServoingModeInformation,
+    TwistCommand,
+)
 from shared.kinematics import Gen3Kinematics, Gen3Parameters
 from shared.sim.arm_sim import ArmSimConfig, SimulatedArm
 
-# The fake's own enum values (Kortex's names; the numbers mean nothing outside this module).
-SINGLE_LEVEL_SERVOING = 2
-LOW_LEVEL_SERVOING = 3
-CARTESIAN_REFERENCE_FRAME_BASE = 3
-CARTESIAN_REFERENCE_FRAME_TOOL = 2
 FRAME_ID_MODULO = 65536  # Kortex frame ids are 16-bit counters
-
-
-class FakeKortexError(Exception):
-    """A call the fake robot refused (the role of Kortex's KServerException)."""
-
-
-# --- messages (attribute bags shaped like Kortex's protobuf messages) ------------------------------
-
-
-@dataclass
-class Twist:
-    linear_x: float = 0.0  # [m/s]
-    linear_y: float = 0.0
-    linear_z: float = 0.0
-    angular_x: float = 0.0  # [deg/s]
-    angular_y: float = 0.0
-    angular_z: float = 0.0
-
-
-@dataclass
-class TwistCommand:
-    reference_frame: int = 0
-    duration: int = 0
-    twist: Twist = field(default_factory=Twist)
-
-
-@dataclass
-class ServoingModeInformation:
-    servoing_mode: int = 0
-
-
-@dataclass
-class CreateSessionInfo:
-    username: str = ""
-    password: str = ""
-    session_inactivity_timeout: int = 0  # [ms]
-    connection_inactivity_timeout: int = 0  # [ms]
-
-
-@dataclass
-class ActuatorFeedback:
-    position: float = 0.0  # [deg], 0 to 360
-    velocity: float = 0.0  # [deg/s]
-
-
-@dataclass
-class Feedback:
-    frame_id: int = 0
-    actuators: list[ActuatorFeedback] = field(default_factory=list)
-
-
-@dataclass
-class RouterClientSendOptions:
-    andForget: bool = False  # noqa: N815 (Kortex's name)
-    delay_ms: int = 0
-    timeout_ms: int = 10000
+# The robot's own inactivity timeouts for a session that asks for none (0 ms): the values of
+# Kinova's examples.
+DEFAULT_SESSION_INACTIVITY_TIMEOUT_S = 60.0
+DEFAULT_CONNECTION_INACTIVITY_TIMEOUT_S = 2.0
+# Where the fake Gen3 starts without a scenario (a real-robot graph run without the robot, the
+# fake process): a bent posture with the sensor pointing down, inside the default workspace box.
+FAKE_HOME_Q_DEG = (0.0, 20.0, 180.0, -100.0, 0.0, -60.0, 90.0)
 
 
 @dataclass
@@ -129,23 +94,32 @@ class FakeGen3:
         port: int = KORTEX_TCP_PORT,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] | None = None,
+        session_inactivity_timeout_s: float = DEFAULT_SESSION_INACTIVITY_TIMEOUT_S,
+        connection_inactivity_timeout_s: float = DEFAULT_CONNECTION_INACTIVITY_TIMEOUT_S,
     ) -> None:
+        if not (session_inactivity_timeout_s > 0.0 and connection_inactivity_timeout_s > 0.0):
+            raise ValueError("the robot's default inactivity timeouts must be > 0 s")
+        self.default_timeouts_s = (session_inactivity_timeout_s, connection_inactivity_timeout_s)
         self.arm = arm
         self.username, self.password, self.port = username, password, port
         self.clock = clock
         self.sleep = sleep
         self.calls: list[FakeCall] = []
+        self.call_counts: Counter[str] = Counter()  # every call by name (``calls`` may be trimmed)
         self.reachable = True
         self.feedback_frozen = False
         self.hanging = False
         self.session_open = False
         self.servoing_mode: int | None = None
-        self.connection_timeout_s: float | None = None
+        self.connection_timeout_s: float | None = None  # the open session's
+        self.session_timeout_s: float | None = None
         self.session_timeouts_ms: tuple[int, int] | None = None  # (session, connection), as sent
         self.inactivity_stops = 0
+        self.last_inactivity: str | None = None  # which timeout ended the last session it ended
         self._failures: dict[str, list[str]] = {}
         self._t0: float | None = None  # clock time of the arm's t = 0
         self._heard_t: float | None = None  # when the robot last heard from its client
+        self._called_t: float | None = None  # ... and last had a call other than KeepAlive
         self._frame_id = 0
         self._last_feedback: Feedback | None = None
 
@@ -159,6 +133,9 @@ class FakeGen3:
         sleep: Callable[[float], None] | None = None,
         username: str = "admin",
         password: str = "admin",
+        port: int = KORTEX_TCP_PORT,
+        session_inactivity_timeout_s: float = DEFAULT_SESSION_INACTIVITY_TIMEOUT_S,
+        connection_inactivity_timeout_s: float = DEFAULT_CONNECTION_INACTIVITY_TIMEOUT_S,
     ) -> FakeGen3:
         """A fake Gen3 at joint positions q0 [rad] whose tool frame is T_FT = ``tool_in_flange``."""
         T_FT = tuple(map(tuple, np.asarray(tool_in_flange, dtype=float).tolist()))
@@ -169,12 +146,15 @@ class FakeGen3:
             sleep=sleep,
             username=username,
             password=password,
+            port=port,
+            session_inactivity_timeout_s=session_inactivity_timeout_s,
+            connection_inactivity_timeout_s=connection_inactivity_timeout_s,
         )
 
     # --- what a test does to it ---------------------------------------------------------------
 
     def fail(self, name: str, times: int = 1, text: str = "injected failure") -> None:
-        """The next ``times`` calls of ``name`` (e.g. "Base.SendTwistCommand") raise FakeKortexError."""
+        """The next ``times`` calls of ``name`` (e.g. "Base.SendTwistCommand") raise KortexServerError."""
         self._failures.setdefault(name, []).extend([text] * times)
 
     def stall(self, *, feedback: bool = True, hang: bool = False) -> None:
@@ -203,14 +183,34 @@ class FakeGen3:
         self._advance()
         return self.arm.commanded_twist
 
+    def state(self) -> dict[str, Any]:
+        """What the robot holds now (no Kortex call: nobody's activity, no record)."""
+        self._advance()
+        return {
+            "session_open": self.session_open,
+            "servoing_mode": self.servoing_mode,
+            "tool_twist": self.arm.commanded_twist.tolist(),  # in T [m/s, rad/s]
+            "q": self.arm.q.tolist(),  # [rad]
+            "q_dot": self.arm.q_dot.tolist(),  # [rad/s]
+            "calls": dict(self.call_counts),
+            "inactivity_stops": self.inactivity_stops,
+            "last_inactivity": self.last_inactivity,
+        }
+
     # --- time and the robot's own rules ------------------------------------------------------------
 
     def _advance(self) -> None:
+        """Integrate the arm up to now, ending the session at the first inactivity deadline passed."""
         now = self.clock()
         if self._t0 is None:
             self._t0 = now - self.arm.t
-        if self.session_open and self._heard_t is not None and self.connection_timeout_s is not None:
-            deadline = self._heard_t + self.connection_timeout_s
+        if self.session_open:
+            deadlines = []
+            if self._heard_t is not None and self.connection_timeout_s is not None:
+                deadlines.append((self._heard_t + self.connection_timeout_s, "connection inactivity timeout"))
+            if self._called_t is not None and self.session_timeout_s is not None:
+                deadlines.append((self._called_t + self.session_timeout_s, "session inactivity timeout"))
+            deadline, why = min(deadlines, default=(math.inf, ""))
             if now > deadline:  # the robot drops a silent client: session closed, arm stopped
                 if deadline - self._t0 > self.arm.t:
                     self.arm.step(deadline - self._t0)
@@ -218,6 +218,7 @@ class FakeGen3:
                 self.session_open = False
                 self.servoing_mode = None
                 self.inactivity_stops += 1
+                self.last_inactivity = why
         if now - self._t0 > self.arm.t:
             self.arm.step(now - self._t0)
 
@@ -227,6 +228,7 @@ class FakeGen3:
         self._advance()
         call = FakeCall(self.clock(), name, args)
         self.calls.append(call)
+        self.call_counts[name] += 1
         try:
             if not self.reachable:
                 raise ConnectionResetError("the connection to the robot is lost")
@@ -236,11 +238,13 @@ class FakeGen3:
                     self.sleep(timeout_ms / 1000.0)
                 raise TimeoutError(f"{name}: no answer within {timeout_ms} ms")
             self._heard_t = call.t
+            if name != "SessionManager.KeepAlive":
+                self._called_t = call.t
             queued = self._failures.get(name)
             if queued:
-                raise FakeKortexError(f"{name}: {queued.pop(0)}")
+                raise KortexServerError(f"{name}: {queued.pop(0)}")
             if session and not self.session_open:
-                raise FakeKortexError(f"{name}: no session (create one first)")
+                raise KortexServerError(f"{name}: no session (create one first)")
         except Exception as error:
             call.outcome = f"{type(error).__name__}: {error}"
             raise
@@ -258,19 +262,24 @@ class FakeGen3:
         call = self._enter("SessionManager.CreateSession", (info.username,), None, session=False)
         if (info.username, info.password) != (self.username, self.password):
             call.outcome = "refused: bad credentials"
-            raise FakeKortexError("SessionManager.CreateSession: wrong user name or password")
-        if info.connection_inactivity_timeout <= 0 or info.session_inactivity_timeout <= 0:
+            raise KortexServerError("SessionManager.CreateSession: wrong user name or password")
+        if info.connection_inactivity_timeout < 0 or info.session_inactivity_timeout < 0:
             call.outcome = "refused: timeouts"
-            raise FakeKortexError("SessionManager.CreateSession: the inactivity timeouts must be > 0 ms")
+            raise KortexServerError("SessionManager.CreateSession: the inactivity timeouts must be >= 0 ms")
         self.session_open = True
         self.servoing_mode = None
-        self.connection_timeout_s = info.connection_inactivity_timeout / 1000.0
+        session_default_s, connection_default_s = self.default_timeouts_s
+        self.session_timeout_s = info.session_inactivity_timeout / 1000.0 or session_default_s
+        self.connection_timeout_s = info.connection_inactivity_timeout / 1000.0 or connection_default_s
         self.session_timeouts_ms = (info.session_inactivity_timeout, info.connection_inactivity_timeout)
 
     def _close_session(self, options: Any) -> None:
         self._enter("SessionManager.CloseSession", (), options, session=False)
         self.session_open = False
         self.arm.stop()  # a closed session holds no twist
+
+    def _keep_alive(self, options: Any) -> None:
+        self._enter("SessionManager.KeepAlive", (), options)
 
     def _set_servoing_mode(self, info: ServoingModeInformation, options: Any) -> None:
         self._enter("Base.SetServoingMode", (info.servoing_mode,), options)
@@ -283,10 +292,10 @@ class FakeGen3:
         call = self._enter("Base.SendTwistCommand", (command.reference_frame, linear, angular_deg_s), options)
         if self.servoing_mode != SINGLE_LEVEL_SERVOING:
             call.outcome = "refused: servoing mode"
-            raise FakeKortexError("Base.SendTwistCommand: twist commands need SINGLE_LEVEL_SERVOING")
+            raise KortexServerError("Base.SendTwistCommand: twist commands need SINGLE_LEVEL_SERVOING")
         if command.reference_frame != CARTESIAN_REFERENCE_FRAME_TOOL:
             call.outcome = "refused: reference frame"
-            raise FakeKortexError("Base.SendTwistCommand: the fake Gen3 takes tool-frame twists only")
+            raise KortexServerError("Base.SendTwistCommand: the fake Gen3 takes tool-frame twists only")
         self.arm.command_twist(np.r_[np.asarray(linear, float), np.radians(np.asarray(angular_deg_s, float))])
 
     def _stop(self, options: Any) -> None:
@@ -337,6 +346,9 @@ class FakeGen3:
             def CloseSession(self, options: Any = None) -> None:  # noqa: N802
                 robot._close_session(options)
 
+            def KeepAlive(self, deviceId: int = 0, options: Any = None) -> None:  # noqa: N802
+                robot._keep_alive(options)
+
         class BaseClient:
             def __init__(self, router: RouterClient) -> None:
                 self.router = router
@@ -369,13 +381,6 @@ class FakeGen3:
             SessionManager=SessionManager,
             BaseClient=BaseClient,
             BaseCyclicClient=BaseCyclicClient,
-            Base_pb2=SimpleNamespace(
-                TwistCommand=TwistCommand,
-                ServoingModeInformation=ServoingModeInformation,
-                SINGLE_LEVEL_SERVOING=SINGLE_LEVEL_SERVOING,
-                LOW_LEVEL_SERVOING=LOW_LEVEL_SERVOING,
-                CARTESIAN_REFERENCE_FRAME_TOOL=CARTESIAN_REFERENCE_FRAME_TOOL,
-                CARTESIAN_REFERENCE_FRAME_BASE=CARTESIAN_REFERENCE_FRAME_BASE,
-            ),
-            Session_pb2=SimpleNamespace(CreateSessionInfo=CreateSessionInfo),
+            Base_pb2=BASE_PB2,
+            Session_pb2=SESSION_PB2,
         )
