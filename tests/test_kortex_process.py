@@ -8,6 +8,7 @@ The robot's timeout rules are checked first on the in-process fake, on the test'
 from __future__ import annotations
 
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -15,13 +16,14 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 
 from services.bridge import BridgeNode
 from services.graph import GraphConfig, build_node, load_graph
 from shared.devices.kortex import KortexArm
-from shared.devices.kortex_socket import CreateSessionInfo, KortexServerError
+from shared.devices.kortex_socket import CreateSessionInfo, FrameReader, KortexServerError, Link
 from shared.messages import AppliedReason, Header, ServiceState, TwistCommand
 from shared.pipeline.node import Emit
 from shared.sim.fake_kortex import (
@@ -81,6 +83,39 @@ def test_a_session_asking_no_timeouts_gets_the_robots_defaults() -> None:
         _session(fake, session_ms=-1, connection_ms=100)
     with pytest.raises(ValueError, match="> 0 s"):
         FakeGen3.at(np.radians(FAKE_HOME_Q_DEG), np.eye(4), connection_inactivity_timeout_s=0.0)
+
+
+# --- the socket's calls ---------------------------------------------------------------------------------
+
+
+def test_a_call_that_timed_out_leaves_the_stream_in_step() -> None:
+    with socket.create_server((LOCALHOST, 0)) as server:
+        link = Link(timeout_s=5.0)
+        link.connect(LOCALHOST, server.getsockname()[1])
+        robot, _ = server.accept()
+        with robot:
+            requests = FrameReader(robot)
+            with pytest.raises(TimeoutError, match=r"Base\.Stop: no answer"):
+                link.call("Base.Stop", {}, 0.05)  # nobody answers in time
+            assert requests.read(time.monotonic() + 5.0) == {"id": 1, "call": "Base.Stop", "args": {}}
+
+            def frame(message: dict[str, object]) -> bytes:
+                body = msgpack.packb(message)
+                return len(body).to_bytes(4, "big") + body
+
+            late = frame({"id": 1, "result": "stopped late"})
+            robot.sendall(late[:3])  # half a frame, then nothing
+            with pytest.raises(TimeoutError):
+                link.call("BaseCyclic.RefreshFeedback", {}, 0.05)
+            robot.sendall(late[3:] + frame({"id": 2, "result": "old"}) + frame({"id": 3, "result": "mine"}))
+            assert link.open and link.call("Base.Stop", {}, 5.0) == "mine"  # the late answers dropped
+            robot.sendall(frame({"id": 4, "error": "KortexServerError: refused"}))
+            with pytest.raises(KortexServerError, match="refused"):
+                link.call("Base.Stop", {}, 5.0)
+            robot.shutdown(socket.SHUT_RDWR)
+            with pytest.raises(ConnectionError):  # reset, or a broken pipe
+                link.call("Base.Stop", {}, 5.0)
+            assert not link.open  # a closed stream closes the link
 
 
 # --- the fake Gen3 process -----------------------------------------------------------------------------
@@ -215,6 +250,7 @@ def test_a_stopped_robot_process_never_holds_up_the_bridges_deadman(fake_process
         continued.set()
         fake_process.process.send_signal(signal.SIGCONT)
 
+    deadman_stops = bridge.deadman_stops
     watchdog = threading.Timer(60.0, rescue)
     watchdog.start()
     try:
@@ -223,7 +259,7 @@ def test_a_stopped_robot_process_never_holds_up_the_bridges_deadman(fake_process
     finally:
         watchdog.cancel()
     assert not continued.is_set() and still_stopped  # returned before the robot did anything
-    assert bridge.deadman_stops == 1
+    assert bridge.deadman_stops == deadman_stops + 1
     applied = [e.message for e in emits if e.stream == "applied_twist"]
     assert applied and all(a.reason is AppliedReason.STOPPED and not any(a.twist) for a in applied)
     details = bridge.health_details()

@@ -152,13 +152,21 @@ def _remaining(deadline: float | None) -> float | None:
 
 
 def send_frame(sock: socket.socket, message: dict[str, Any], deadline: float | None = None) -> None:
-    """Send one frame by ``deadline`` (monotonic [s]; None: block). A frame cut short by the
-    deadline leaves the stream broken: the caller must close the socket."""
+    """Send one frame by ``deadline`` (monotonic [s]; None: block): TimeoutError if none of it
+    went, ConnectionResetError if the deadline cut it short (the stream is broken then)."""
     body = msgpack.packb(message, use_bin_type=True)
-    view = memoryview(_LENGTH.pack(len(body)) + body)
+    frame = memoryview(_LENGTH.pack(len(body)) + body)
+    view = frame
     while view:
-        sock.settimeout(_remaining(deadline))
-        sent = sock.send(view)
+        try:
+            sock.settimeout(_remaining(deadline))
+            sent = sock.send(view)
+        except TimeoutError:
+            if len(view) < len(frame):
+                raise ConnectionResetError(
+                    "a frame cut short by its deadline: the stream is broken"
+                ) from None
+            raise
         view = view[sent:]
 
 
@@ -239,11 +247,7 @@ class Link:
                 raise ConnectionResetError(f"{name}: not connected")
             self._id += 1
             request_id = self._id
-            try:
-                send_frame(sock, {"id": request_id, "call": name, "args": args}, deadline)
-            except TimeoutError:
-                self.close()  # a frame cut short: the stream is broken
-                raise
+            send_frame(sock, {"id": request_id, "call": name, "args": args}, deadline)
             self.last_sent = time.monotonic()
             while True:
                 try:

@@ -12,7 +12,8 @@ timeouts end a silent session and stop the arm when nobody calls at all.
 The timeouts are the session's (its CreateSession's); a session asking 0 ms gets the robot's
 defaults (``--session-inactivity-timeout-s``, ``--connection-inactivity-timeout-s``). A socket its
 client closed ends nothing by itself: the session lapses by its timeout, as when a cable is
-pulled and no close ever arrives. A second session replaces the first (one arm, one commander).
+pulled and no close ever arrives. The robot hears one client: a second session replaces the
+first, and any connection's calls count as its activity (one arm, one commander).
 
 Besides Kortex's calls it answers ``FakeGen3.State`` (:func:`fake_state`: what the arm holds, how
 the last session ended), which counts as nobody's activity, so that a test or an operator may
@@ -143,13 +144,13 @@ class _Connection(socketserver.BaseRequestHandler):
                 request = reader.read()
             except (OSError, ValueError):
                 return  # closed or corrupt: the session, if any, lapses by its timeout
-            call, args = request.get("call"), request.get("args") or {}
-            if first and call != STATE_CALL:
-                self.server.connected(self.client_address)
-                first = False
+            call, args = str(request.get("call")), request.get("args") or {}
             reply: dict[str, Any] = {"id": request.get("id")}
             try:
-                reply["result"] = self.server.answer(str(call), dict(args))
+                if first and call != STATE_CALL:
+                    first = False
+                    self.server.connected(self.client_address)
+                reply["result"] = self.server.answer(call, dict(args))
             except Exception as error:  # the robot's refusal, sent back as Kortex's would be
                 reply["error"] = f"{type(error).__name__}: {error}"
             try:
