@@ -189,7 +189,12 @@ class FrameReader:
                 if len(self._buffer) >= end:
                     body = bytes(self._buffer[_LENGTH.size : end])
                     del self._buffer[:end]
-                    message = msgpack.unpackb(body, raw=False)
+                    try:
+                        message = msgpack.unpackb(body, raw=False)
+                    except Exception as error:  # msgpack's own errors, whatever the bytes
+                        raise ConnectionResetError(
+                            f"an undecodable frame ({error}): the stream is corrupt"
+                        ) from None
                     if not isinstance(message, dict):
                         raise ConnectionResetError("a frame that is not a map: the stream is corrupt")
                     return message

@@ -142,7 +142,7 @@ class _Connection(socketserver.BaseRequestHandler):
         while True:
             try:
                 request = reader.read()
-            except (OSError, ValueError):
+            except OSError:
                 return  # closed or corrupt: the session, if any, lapses by its timeout
             call, args = str(request.get("call")), request.get("args") or {}
             reply: dict[str, Any] = {"id": request.get("id")}
