@@ -214,8 +214,8 @@ class KortexConfig(Strict):
     # The robot stops a client silent this long: the backstop if this process dies.
     connection_inactivity_timeout_s: float = Field(1.0, ge=0.1, le=60.0)
     rpc_timeout_s: float = Field(0.1, gt=0.0, le=10.0)  # each call's RouterClientSendOptions.timeout_ms
-    # The connect's and CreateSession's (the arm is stopped meanwhile; opening a session may take
-    # a robot longer than answering a call).
+    # CreateSession's, and the socket connect's with the fake process (the arm is stopped
+    # meanwhile; opening a session may take a robot longer than answering a call).
     connect_timeout_s: float = Field(2.0, gt=0.0, le=10.0)
     stall_s: float = Field(0.1, gt=0.0, le=5.0)  # positions frozen this long while moving: stalled
     # Frames: T_FT, the robot's tool configuration (identity if left at zero), and T_TC.
