@@ -99,7 +99,8 @@ def analyse(samples: list[dict[str, Any]], duration_s: float) -> dict[str, Any]:
 
 def recording_check(folder: Path) -> dict[str, Any]:
     """Whether the run's recording is complete: clean files, no sequence gaps (but the frames')."""
-    from services.tools.report import load_runs, run_entry
+    from services.tools.report_load import load_runs
+    from services.tools.report_metrics import run_entry
 
     files = sorted(folder.glob("*.mcap"))
     if not files:

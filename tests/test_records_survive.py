@@ -16,7 +16,7 @@ from services.cli import main
 from services.estimator import MAX_PENDING_MEASUREMENTS, EstimatorNode
 from services.graph import FEATURE_GRAPH, build_node, load_graph
 from services.logger import LoggerNode
-from services.tools.report import FIGURES
+from services.tools.report_figures import FIGURES
 from services.tools.report_sanity import Skipped, implausible, sane_messages
 from shared.messages import (
     AppliedReason,

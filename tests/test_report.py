@@ -24,7 +24,9 @@ from mcap.writer import CompressionType, Writer
 from services.cli import main
 from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, GraphConfig, load_graph
 from services.supervisor import Supervisor
-from services.tools.report import FIGURES, load_runs, write_report
+from services.tools.report import write_report
+from services.tools.report_figures import FIGURES
+from services.tools.report_load import load_runs
 from services.tools.run import SimTrial, trial_graph
 from shared.recording import RecordingReader
 
