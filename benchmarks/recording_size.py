@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph  # noqa: E402
 from services.tools.provenance import machine_info, write_section  # noqa: E402
 from services.tools.run import SimTrial  # noqa: E402
-from shared.recording import info  # noqa: E402
+from shared.recording_info import info  # noqa: E402
 
 DOC = ROOT / "docs" / "deploy.md"
 SETTINGS: dict[str, dict[str, object]] = {

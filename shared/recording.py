@@ -1,36 +1,39 @@
-"""Reading recordings (the logger's MCAP files), pure of Zenoh: iterate, describe, recover.
+"""Reading recordings (the logger's MCAP files), pure of Zenoh: the one place that parses MCAP.
 
-A file the logger finished holds its summary and footer; one whose logger was killed (SIGKILL, a
-power cut) ends wherever the last write stopped: no summary, no footer, perhaps a chunk torn in
-two. ``mcap``'s indexed reader refuses such a file, so :class:`RecordingReader` reads record by
-record from the start instead and keeps every complete chunk:
+Two ways in, by what a reader needs:
 
-- a chunk whose bytes are all there and whose data decompresses (and matches its CRC) yields its
-  messages; a damaged chunk in the middle (its framing intact) is skipped, and said so;
-- the first record that is cut short, or whose framing cannot be trusted, ends the reading;
-  :attr:`RecordingReader.ending` then says how the file ended and what was lost (the torn bytes,
-  the log times a torn chunk's header names).
+- :class:`RecordingReader`, for any file, finished or not. A file the logger finished holds its
+  summary and footer; one whose logger was killed (SIGKILL, a power cut) ends wherever the last
+  write stopped: no summary, no footer, perhaps a chunk torn in two. ``mcap``'s indexed reader
+  refuses such a file, so this reads record by record from the start instead and keeps every
+  complete chunk: a chunk whose bytes are all there and whose data decompresses (and matches its
+  CRC) yields its messages; a damaged chunk in the middle (its framing intact) is skipped, and
+  said so; the first record that is cut short, or whose framing cannot be trusted, ends the
+  reading, and :attr:`RecordingReader.ending` says how the file ended and what was lost (the torn
+  bytes, the log times a torn chunk's header names).
+- :func:`read_index`, for a finished file only (`vbt replay`): its summary (channels, counts, time
+  range, metadata) without reading a message, and :meth:`RecordingIndex.messages`, the messages of
+  chosen topics in log-time order through the file's index (only the chunks that hold them).
 
-:func:`info` describes a file (channels, schemas, counts, time range, metadata, the gaps in each
-channel's sequence numbers, how it ended); :func:`recover` writes what a cut-short file still
-holds to a new, complete MCAP (chunked, LZ4, with a summary and footer) that any reader opens.
-Bad input (a missing file, a file that is not MCAP) raises :class:`RecordingError`. Tactile
-frames the logger packed (``shared/frame_codec.py``) come out of ``messages`` as they travelled.
+Describing a file in full is ``shared/recording_info.py``; recovering one cut short,
+``shared/recording_recover.py``. Bad input (a missing file, a file that is not MCAP, for the
+index one not finished) raises :class:`RecordingError`. Tactile frames the logger packed
+(``shared/frame_codec.py``) come out of both as they travelled.
 """
 
 from __future__ import annotations
 
-import contextlib
 import io
 import os
 import struct
-from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from collections.abc import Collection, Generator, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
+from mcap.reader import make_reader
 from mcap.records import (
     Attachment,
     Channel,
@@ -45,16 +48,15 @@ from mcap.records import (
     Statistics,
 )
 from mcap.stream_reader import breakup_chunk
-from mcap.writer import CompressionType, Writer
 
 from shared.frame_codec import FRAME_ENCODING, FrameCodecError
 from shared.frame_codec import unpack as unpack_frame
 
 MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
 RECORD_HEAD = 9  # opcode (1 byte) and length (8)
-U32 = 2**32
-MAX_GAPS_LISTED = 100  # per channel; beyond, only counted
-RECOVER_CHUNK_BYTES = 1 << 20
+UNFINISHED = (
+    "its writer did not finish it (a logger killed?); `vbt recover FILE -o OUT` restores what it holds"
+)
 
 # Records of the data section whose content the reader keeps; the rest (indexes, the summary's
 # statistics and offsets) it can rebuild or does without.
@@ -329,222 +331,130 @@ class RecordingReader:
             yield record
 
 
-# --- info ------------------------------------------------------------------------------------------
+# --- a finished file, through its index --------------------------------------------------------------
 
 
-@dataclass
-class Gap:
-    """Sequence numbers missing between two consecutive messages of a channel."""
+@dataclass(frozen=True)
+class IndexedChannel:
+    """One channel as a finished file's summary lists it."""
 
-    after: int  # the sequence number before the gap
-    before: int  # the one after it
-    missing: int
-    log_time: int  # when the message after the gap was logged
-
-
-@dataclass
-class ChannelInfo:
     id: int
     topic: str
     message_encoding: str
     schema_name: str
-    schema_encoding: str
-    messages: int = 0
-    first_log_time: int | None = None
-    last_log_time: int | None = None
-    first_sequence: int | None = None
-    last_sequence: int | None = None
-    missing: int = 0  # sequence numbers skipped, in all
-    gap_count: int = 0
-    gaps: list[Gap] = field(default_factory=list)  # the first MAX_GAPS_LISTED
-    out_of_order: int = 0  # messages whose number did not move forward (a repeat, a restart)
-
-    def add(self, sequence: int, log_time: int) -> None:
-        if self.messages == 0:
-            self.first_log_time, self.first_sequence = log_time, sequence
-        else:
-            assert self.last_sequence is not None
-            # MCAP's numbers are 32 bits (the logger wraps them): a step is taken modulo 2**32.
-            step = (sequence - self.last_sequence) % U32
-            if step == 0 or step >= U32 // 2:
-                self.out_of_order += 1
-            elif step > 1:
-                self.missing += step - 1
-                self.gap_count += 1
-                if len(self.gaps) < MAX_GAPS_LISTED:
-                    self.gaps.append(Gap(self.last_sequence, sequence, step - 1, log_time))
-        self.messages += 1
-        self.last_sequence = sequence
-        first = self.first_log_time
-        self.first_log_time = log_time if first is None else min(first, log_time)
-        self.last_log_time = log_time if self.last_log_time is None else max(self.last_log_time, log_time)
-
-
-@dataclass
-class RecordingInfo:
-    path: str
-    size_bytes: int
-    profile: str
-    library: str
-    channels: list[ChannelInfo]
-    metadata: dict[str, dict[str, str]]  # by name (a name written twice: its last)
     messages: int
-    chunks: int
-    start_ns: int | None  # the first and last log time
-    end_ns: int | None
-    orphans: int
-    ending: Ending
+
+
+@dataclass(frozen=True)
+class RecordingIndex:
+    """A finished recording as its summary describes it (see :func:`read_index`)."""
+
+    path: Path
+    channels: tuple[IndexedChannel, ...]
+    metadata: dict[str, dict[str, str]]  # by name (a name written twice: its last)
+    start_ns: int  # the first and last log time (0 for a file without messages)
+    end_ns: int
 
     @property
-    def missing(self) -> int:
-        return sum(c.missing for c in self.channels)
+    def span_s(self) -> float:
+        return (self.end_ns - self.start_ns) / 1e9
 
-    def to_dict(self) -> dict[str, Any]:
-        data = asdict(self)
-        data["missing"] = self.missing
-        data["ending"]["lost_bytes"] = self.ending.lost_bytes
-        data["ending"]["intact"] = self.ending.intact
-        return data
+    def counts(self) -> dict[str, int]:
+        """Messages per topic (a topic of several channels: their sum)."""
+        counts: dict[str, int] = {}
+        for c in self.channels:
+            counts[c.topic] = counts.get(c.topic, 0) + c.messages
+        return counts
+
+    def value(self, name: str) -> str | None:
+        """A metadata item as the logger writes it (a record of its own: ``{"value": text}``)."""
+        item = self.metadata.get(name)
+        return None if item is None else item.get("value", "")
+
+    def messages(self, topics: Collection[str]) -> Generator[RecordedMessage, None, None]:
+        """The messages of ``topics``, lazily, in log-time order (the recorded order within one
+        log time), through the index: only the chunks that hold them are read. A packed tactile
+        frame comes back as the bytes that travelled; one that does not unpack, or a file that
+        cannot be read on, raises RecordingError."""
+        wanted = sorted(set(topics) & {c.topic for c in self.channels})
+        if not wanted:
+            return
+        try:
+            with self.path.open("rb") as f:
+                for schema, channel, message in make_reader(f).iter_messages(
+                    topics=wanted, log_time_order=True
+                ):
+                    data = bytes(message.data)
+                    if channel.message_encoding == FRAME_ENCODING:
+                        try:
+                            data = unpack_frame(data)
+                        except FrameCodecError as error:
+                            raise RecordingError(
+                                f"{self.path}: a packed frame at {message.log_time} ns: {error}"
+                            ) from None
+                    yield RecordedMessage(
+                        channel_id=channel.id,
+                        topic=channel.topic,
+                        schema_name="" if schema is None else schema.name,
+                        log_time=message.log_time,
+                        publish_time=message.publish_time,
+                        sequence=message.sequence,
+                        data=data,
+                    )
+        except (McapError, OSError, EOFError, ValueError) as error:
+            if isinstance(error, RecordingError):
+                raise
+            raise RecordingError(
+                f"{self.path}: cannot read its messages ({type(error).__name__}: {error})"
+            ) from None
 
 
-def info(path: str | Path) -> RecordingInfo:
-    """What a recording holds (one pass over the whole file); RecordingError for bad input."""
-    reader = RecordingReader(path)
-    channels: dict[int, ChannelInfo] = {}
-    count = 0
-    for record in reader.records():
-        if isinstance(record, Channel):
-            schema = reader.schemas.get(record.schema_id)
-            channels[record.id] = ChannelInfo(
-                record.id,
-                record.topic,
-                record.message_encoding,
+def read_index(path: str | Path) -> RecordingIndex:
+    """A finished recording's summary: its channels with their message counts, the time range
+    of its messages and its metadata, read without a message. RecordingError for a file that is
+    missing, not an MCAP, or not finished (no footer, no summary: :class:`RecordingReader`
+    reads such a file, and `vbt recover` restores it)."""
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise RecordingError(f"{p}: no such file")
+    if not p.is_file():
+        raise RecordingError(f"{p}: not a file")
+    try:
+        with p.open("rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            head = f.read(len(MAGIC))
+            f.seek(max(0, size - len(MAGIC)))
+            tail = f.read(len(MAGIC))
+            if head != MAGIC:
+                raise RecordingError(f"{p}: not an MCAP file (it does not start with MCAP's magic bytes)")
+            if tail != MAGIC or size < 2 * len(MAGIC):
+                raise RecordingError(f"{p}: the MCAP file ends before its footer: {UNFINISHED}")
+            f.seek(0)
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                raise RecordingError(f"{p}: the MCAP file has no summary: {UNFINISHED}")
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    except RecordingError:
+        raise
+    except (McapError, OSError, EOFError, ValueError, KeyError, IndexError, struct.error) as error:
+        # The mcap package raises several types for bytes that are not an MCAP file.
+        raise RecordingError(f"{p}: not a readable MCAP file ({type(error).__name__}: {error})") from None
+    stats = summary.statistics
+    counts = dict(stats.channel_message_counts) if stats is not None else {}
+    channels = []
+    for channel_id, channel in summary.channels.items():
+        schema = summary.schemas.get(channel.schema_id)
+        channels.append(
+            IndexedChannel(
+                channel_id,
+                channel.topic,
+                channel.message_encoding,
                 "" if schema is None else schema.name,
-                "" if schema is None else schema.encoding,
+                counts.get(channel_id, 0),
             )
-        elif isinstance(record, Message):
-            channels[record.channel_id].add(record.sequence, record.log_time)
-            count += 1
-    assert reader.ending is not None
-    firsts = [c.first_log_time for c in channels.values() if c.first_log_time is not None]
-    lasts = [c.last_log_time for c in channels.values() if c.last_log_time is not None]
-    header = reader.header
-    return RecordingInfo(
-        path=str(reader.path),
-        size_bytes=reader.ending.size,
-        profile="" if header is None else header.profile,
-        library="" if header is None else header.library,
-        channels=sorted(channels.values(), key=lambda c: c.topic),
-        metadata={m.name: dict(m.metadata) for m in reader.metadata},
-        messages=count,
-        chunks=reader.chunks,
-        start_ns=min(firsts) if firsts else None,
-        end_ns=max(lasts) if lasts else None,
-        orphans=reader.orphans,
-        ending=reader.ending,
-    )
-
-
-# --- recover ---------------------------------------------------------------------------------------
-
-
-@dataclass
-class RecoverResult:
-    out: Path
-    messages: int
-    chunks: int  # complete chunks of the input
-    channels: int
-    schemas: int
-    metadata: int
-    attachments: int
-    orphans: int  # messages of channels the file never defined: left out
-    ending: Ending  # how the input ended
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    if b.exists():
-        with contextlib.suppress(OSError):
-            return a.samefile(b)
-    return a.resolve() == b.resolve()
-
-
-def recover(path: str | Path, out: str | Path, *, overwrite: bool = False) -> RecoverResult:
-    """Write every message of every complete chunk of ``path``, with its schemas, channels,
-    metadata and attachments, to a new MCAP file ``out`` (chunked, LZ4, summary and footer).
-
-    Refuses (RecordingError) to write over its input, or over an existing ``out`` unless
-    ``overwrite``; ``out`` appears only once it is whole (it is written beside, then renamed)."""
-    source, target = Path(path), Path(out)
-    reader = RecordingReader(source)  # bad input is reported before anything is written
-    if _same_file(source, target):
-        raise RecordingError(f"{target}: that is the input; recover writes a new file")
-    if target.is_dir():
-        raise RecordingError(f"{target}: a folder; give the new file's name")
-    if target.exists() and not overwrite:
-        raise RecordingError(f"{target}: exists (remove it, or overwrite it on purpose)")
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise RecordingError(f"{target.parent}: cannot make the folder: {error.strerror or error}") from None
-    partial = target.with_name(f".{target.name}.{os.getpid()}.partial")
-    schemas: dict[int, int] = {}  # the input's ids -> the new file's
-    channels: dict[int, int] = {}
-    messages = metadata = attachments = 0
-    try:
-        with partial.open("wb") as f:
-            writer = Writer(f, chunk_size=RECOVER_CHUNK_BYTES, compression=CompressionType.LZ4)
-            started = False
-            for record in reader.records():
-                if not started:
-                    # The input's header, if its first record is one (it should be), else a bare one.
-                    profile = record.profile if isinstance(record, Header) else ""
-                    library = record.library if isinstance(record, Header) else ""
-                    writer.start(profile=profile, library=f"{library} (recovered by vbt-mpc)".lstrip())
-                    started = True
-                if isinstance(record, Schema):
-                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-                elif isinstance(record, Channel):
-                    schema_id = schemas.get(record.schema_id, 0)
-                    channels[record.id] = writer.register_channel(
-                        record.topic, record.message_encoding, schema_id, record.metadata
-                    )
-                elif isinstance(record, Message):
-                    writer.add_message(
-                        channels[record.channel_id],
-                        log_time=record.log_time,
-                        data=record.data,
-                        publish_time=record.publish_time,
-                        sequence=record.sequence,
-                    )
-                    messages += 1
-                elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, record.metadata)
-                    metadata += 1
-                elif isinstance(record, Attachment):
-                    writer.add_attachment(
-                        record.create_time, record.log_time, record.name, record.media_type, record.data
-                    )
-                    attachments += 1
-            if not started:
-                writer.start(profile="", library="(recovered by vbt-mpc)")
-            writer.finish()
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(partial, target)
-    except OSError as error:
-        raise RecordingError(f"{target}: cannot write: {error.strerror or error}") from None
-    finally:
-        with contextlib.suppress(OSError):
-            partial.unlink()
-    assert reader.ending is not None
-    return RecoverResult(
-        target,
-        messages,
-        reader.chunks,
-        len(channels),
-        len(schemas),
-        metadata,
-        attachments,
-        reader.orphans,
-        reader.ending,
-    )
+        )
+    start = end = 0
+    if stats is not None and stats.message_count:
+        start, end = stats.message_start_time, stats.message_end_time
+    return RecordingIndex(p, tuple(channels), metadata, start, end)

@@ -7,10 +7,10 @@ from pathlib import Path
 
 from services.frame_recording import FramePolicy
 from services.graph import DEFAULT_GRAPH, GraphConfig, build_node, load_graph
-from services.tools.replay import read_recording
 from shared.frame_codec import FRAME_ENCODING
 from shared.messages import Header, JointState, TactileFrame, encode
-from shared.recording import RecordingReader, info
+from shared.recording import RecordingReader, read_index
+from shared.recording_info import info
 from tests.test_frame_codec import rendered_frame
 
 NS = 1_000_000_000
@@ -61,8 +61,8 @@ def test_frames_are_packed_and_read_back_byte_for_byte(tmp_path: Path) -> None:
         by_topic.setdefault(m.topic, []).append(m.data)
     assert by_topic["vbt/sim/sensor/frame"] == frames
     assert by_topic["vbt/sim/bridge/joint_state"] == joints
-    _, messages = read_recording(path)  # `vbt replay`'s reader
-    assert [r.data for r in messages(["vbt/sim/sensor/frame"])] == frames
+    replayed = read_index(path).messages(["vbt/sim/sensor/frame"])  # `vbt replay`'s way in
+    assert [r.data for r in replayed] == frames
     # Stored once and small: the frames' raw bytes dominate the input, not the file.
     assert path.stat().st_size < 0.4 * sum(len(f) for f in frames)
     # The frames' Foxglove views at 1 Hz: two seconds, two or three of each.

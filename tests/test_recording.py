@@ -49,7 +49,8 @@ from shared.messages import (
 )
 from shared.pipeline.config import BusConfig
 from shared.pipeline.node import StreamKind
-from shared.recording import info, recover
+from shared.recording_info import info
+from shared.recording_recover import recover
 from tests.helpers import free_port, unique_robot, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -80,7 +80,7 @@ from shared.messages import (
 )
 from shared.pipeline.config import BusConfig
 from shared.pipeline.node import Emits, Node
-from shared.recording import info
+from shared.recording_info import info
 from tests.helpers import running, unique_robot, wait_until
 from tests.test_messages import examples
 

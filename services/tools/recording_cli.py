@@ -21,7 +21,9 @@ import os
 import sys
 from datetime import UTC, datetime
 
-from shared.recording import ChannelInfo, RecordingError, RecordingInfo, info, recover
+from shared.recording import RecordingError
+from shared.recording_info import ChannelInfo, RecordingInfo, info
+from shared.recording_recover import recover
 
 NS = 1_000_000_000
 SHORT_METADATA = 60  # characters of a metadata value shown inline; longer ones by their size

@@ -13,7 +13,8 @@ a file whose clock went back (a new simulated trial) or whose every stream numbe
 - the contour, if the metadata's scenario has one; the pushes, from the scenario and the trial;
 - the twist the bridge applied and the one the controller commanded, with the bounds;
 - the safety states (stops and their reasons), the capture-to-twist latency from the twists'
-  measurement stamps, each stream's rate, message counts and sequence gaps (``shared.recording``).
+  measurement stamps, each stream's rate, message counts and sequence gaps
+  (``shared.recording_info``).
 
 Time is seconds from the start of the motion: the referee's zero where there is one, else the
 bridge's first twist that is not ``not_started`` (the graph became ready), else the first stamp.
@@ -54,7 +55,8 @@ from shared.messages import (
     TwistCommand,
     decode,
 )
-from shared.recording import RecordedMessage, RecordingError, RecordingInfo, RecordingReader, info
+from shared.recording import RecordedMessage, RecordingError, RecordingReader
+from shared.recording_info import RecordingInfo, info
 from shared.safety import SafetyMode
 from shared.tactile_model import FEATURE_NAMES, XI
 
