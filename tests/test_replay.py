@@ -26,13 +26,15 @@ import zenoh
 from mcap.reader import make_reader
 
 from services.cli import main
+from services.estimator import EstimatorNode
 from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, GraphConfig, build_node, load_graph
-from services.tools.replay import restamp
+from services.tools.replay_live import restamp
 from services.tools.run import SimTrial
 from shared.frame_codec import FRAME_ENCODING
 from shared.frame_codec import unpack as unpack_frame
 from shared.messages import MESSAGE_TYPES, ContourMeasurement, FeatureEstimate, decode
 from shared.pipeline.config import BusConfig
+from shared.pipeline.node import Emits
 from shared.tactile_model import TactileModel
 from tests.helpers import running, wait_until
 
@@ -421,6 +423,35 @@ def test_rerun_of_the_estimator_alone_takes_the_recorded_measurements(
     # 100 times the same filter's bound above. (It was 1e-6 under the paper's white noise, a depth
     # error of 0.05 mm; NNaLF's measured depth errors are about 1 micrometre: the filters differ less.)
     assert float(diff[("estimator/estimate", "xi_delta")]["median"]) > 1e-7  # m
+
+
+def test_a_handler_that_raises_in_a_rerun_meets_the_executors_policy(
+    feature_recording: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The re-run is the in-process executor's: a handler that raises is kept as a fault, the
+    control-path estimator latches (no estimate after it), and the run goes on to its end."""
+    real = EstimatorNode.on_timer
+    calls = 0
+
+    def breaks_once(self: EstimatorNode, now_ns: int) -> Emits:
+        nonlocal calls
+        calls += 1
+        if calls == 40:
+            raise RuntimeError("a broken filter")
+        return real(self, now_ns)
+
+    monkeypatch.setattr(EstimatorNode, "on_timer", breaks_once)
+    out = tmp_path / "broken"
+    assert main(["replay", str(feature_recording), "--rerun", "estimator", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["faults"] == ["estimator: on_timer raised RuntimeError: a broken filter"]
+    e = summary["streams"]["estimator/estimate"]
+    assert 0 < e["rerun"] < e["recorded"] and e["rerun"] == e["matched"]
+    assert calls > 40  # the run went on
+    assert "a handler raised: estimator: on_timer raised RuntimeError" in capsys.readouterr().err
 
 
 def _metadata(path: Path) -> dict[str, str]:
