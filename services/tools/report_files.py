@@ -13,7 +13,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from shared.frame_codec import FRAME_ENCODING
-from shared.recording import RecordedMessage, RecordingInfo, RecordingReader, info
+from shared.recording import RecordedMessage, RecordingReader
+from shared.recording_info import RecordingInfo, info
 
 MESSAGE_ENCODING = "msgpack"  # the raw channels' (services/logger.py)
 FRAME_SCHEMA = "TactileFrame"  # large and of no use to the figures: counted, not kept
