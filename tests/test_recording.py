@@ -238,10 +238,16 @@ def test_a_logger_killed_outright_is_recovered_but_for_its_last_second(
     oldest_lost_s = 0.0
     for feed in feeds:
         sequences = got[f"vbt/{robot}/{feed.stream}"]
-        # Everything up to the cut, in order, nothing missing; then only the last second's.
-        assert sequences == list(range(len(sequences))), feed.stream
         assert sequences, f"{feed.stream}: nothing recovered"
-        lost = feed.sent[len(sequences) :]
+        if feed.kind is StreamKind.FRAME:
+            # A frame input's queue keeps the newest frames (the design): a busy logger may drop
+            # some, so up to the cut they are in order, each one sent, none twice.
+            assert sequences == sorted(set(sequences)), feed.stream
+            assert set(sequences) <= {seq for seq, _ in feed.sent}, feed.stream
+        else:
+            # Everything up to the cut, in order, nothing missing; then only the last second's.
+            assert sequences == list(range(len(sequences))), feed.stream
+        lost = [sent for sent in feed.sent if sent[0] > sequences[-1]]
         if lost:
             oldest_lost_s = max(oldest_lost_s, (killed_ns - lost[0][1]) / NS)
     assert oldest_lost_s <= LOSS_BOUND_S, f"lost messages published {oldest_lost_s:.2f} s before the kill"
