@@ -69,7 +69,9 @@ def topics(path: Path) -> dict[str, list[int]]:
 def test_a_logger_behind_sheds_the_frames_views_never_a_raw_message(tmp_path: Path) -> None:
     types = {"sensor/frame": TactileFrame, "controller/twist": TwistCommand}
     # Every frame and every view kept (frames_hz, frame_views_hz): only shedding may drop a view.
-    node = LoggerNode(LoggerConfig(out_dir=str(tmp_path), frames_hz=None, frame_views_hz=None), "r", types, {})
+    node = LoggerNode(
+        LoggerConfig(out_dir=str(tmp_path), frames_hz=None, frame_views_hz=None), "r", types, {}
+    )
     now = [0]
     node.clock = lambda: now[0]
     node.start(NS)
@@ -98,7 +100,12 @@ def test_a_logger_behind_sheds_the_frames_views_never_a_raw_message(tmp_path: Pa
 def test_without_a_clock_nothing_is_shed(tmp_path: Path) -> None:
     """On simulated time (the one-process executor) the logger has no arrival clock: it keeps up
     by construction, and every frame gets its views."""
-    node = LoggerNode(LoggerConfig(out_dir=str(tmp_path), frames_hz=None, frame_views_hz=None), "r", {"sensor/frame": TactileFrame}, {})
+    node = LoggerNode(
+        LoggerConfig(out_dir=str(tmp_path), frames_hz=None, frame_views_hz=None),
+        "r",
+        {"sensor/frame": TactileFrame},
+        {},
+    )
     node.start(NS)
     for k in range(3):
         node.on_record("sensor/frame", frame_payload(k), 0, NS + k, k)  # "arrived" long ago
