@@ -573,6 +573,10 @@ def background_from_params(
     return np.clip(bg, 1.0, 255.0).astype(np.float32)
 
 
+# Steps of the gel's drape from a cliff between checks whether anything still moves.
+_DRAPE_CHECK = 4
+
+
 def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur of a float32 image; large sigmas at half resolution (same result, faster)."""
     if sigma < 6.0:
@@ -583,11 +587,16 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
 def _blur_half(small: np.ndarray, sigma: float, shape: tuple[int, ...]) -> np.ndarray:
     """:func:`_blur`'s large-sigma path from the image's ``cv2.pyrDown`` (full size ``shape``)."""
     h, w = shape[:2]
+    return cv2.pyrUp(_blur_small(small, sigma), dstsize=(w, h))
+
+
+def _blur_small(small: np.ndarray, sigma: float) -> np.ndarray:
+    """The half-resolution blur of :func:`_blur_half`, before its ``cv2.pyrUp`` (linear: a sum of
+    such blurs may share one)."""
     # pyrDown / pyrUp each add about 1 px (full resolution) of Gaussian blur.
-    small = cv2.GaussianBlur(
+    return cv2.GaussianBlur(
         small, (0, 0), math.sqrt(max(sigma**2 - 2.0, 1.0)) / 2.0, borderType=cv2.BORDER_REFLECT
     )
-    return cv2.pyrUp(small, dstsize=(w, h))
 
 
 @dataclass
@@ -674,6 +683,9 @@ class TactileRenderer:
         self._weights = np.asarray(p.gel_weights, dtype=np.float32) / float(sum(p.gel_weights))
         self._noise_std = np.asarray(p.noise_std, dtype=np.float32)
         self._shade = np.empty((*shape, 3), np.float32)
+        self._img = np.empty((*shape, 3), np.float32)
+        self._blurred = np.empty((*shape, 3), np.float32)
+        self._noise_img = np.empty((*shape, 3), np.float32)
         self._lam = np.empty((*shape, 3), np.float32)
         self._lights_x = self._lights[:, 0].astype(np.float32)
         self._lights_y = self._lights[:, 1].astype(np.float32)
@@ -715,21 +727,24 @@ class TactileRenderer:
         # has not reached the object (at a ridge's ends, where it has fewer loaded neighbours).
         load = pen
         for it in range(p.contact_iterations + 1):
-            smooth = self._kernel(load)
+            # The last response has the bulge too (the load's pyramid level shared with it).
+            smooth = self._kernel(load, bulge=it == p.contact_iterations)
             if it < p.contact_iterations:
                 load = load + np.float32(p.contact_gain) * np.maximum(pen - smooth, np.float32(0.0))
-        if p.bulge > 0:
-            smooth -= np.float32(p.bulge) * _blur(load, p.bulge_sigma_px)
         # The gel cannot follow a cliff (a cube's end face): around one it drapes down at no more
         # than ``max_gel_slope`` (a cone dilation, in 3 x 3 steps of one pixel).
-        conform = pen
+        conform = pen.copy()
         step = np.float32(p.max_gel_slope * k.z_rest / k.f)
         n_steps = min(int(np.ceil(float(pen.max()) / float(step))), 32)
-        for _ in range(n_steps):
-            draped = cv2.dilate(conform, self._cross) - step
-            if not (draped > conform).any():  # no cliff (left): nothing to drape
+        draped = np.empty_like(conform)
+        for i in range(n_steps):
+            cv2.dilate(conform, self._cross, dst=draped)
+            np.subtract(draped, step, out=draped)
+            # No cliff (left): nothing to drape. Checked every few steps: steps past the fixed
+            # point change nothing.
+            if i % _DRAPE_CHECK == 0 and not (draped > conform).any():
                 break
-            conform = np.maximum(conform, draped)
+            np.maximum(conform, draped, out=conform)
         # The gel conforms where the object touches it (and drapes from cliffs), never passes
         # through the object (h >= d; away from the contact it may bulge out, h < 0, where the
         # object leaves room), and is nowhere pushed further than the object's deepest point.
@@ -749,20 +764,29 @@ class TactileRenderer:
         start = int(self.rng.integers(0, self._noise_bank.size - n + 1))
         return self._noise_bank[start : start + n].reshape(shape)
 
-    def _kernel(self, load: np.ndarray) -> np.ndarray:
-        # The half-resolution image is shared by the large scales (_blur would make it for each).
-        small = None
+    def _kernel(self, load: np.ndarray, bulge: bool = False) -> np.ndarray:
+        """The elastomer's response to ``load``: the weighted Gaussians (less the bulge's, if
+        asked). The large scales are blurred at half resolution on one ``cv2.pyrDown`` of the
+        load and brought back by one ``cv2.pyrUp`` of their sum (it is linear)."""
+        p = self.params
+        terms = [(float(w), sigma) for w, sigma in zip(self._weights, p.gel_sigmas_px, strict=True)]
+        if bulge and p.bulge > 0:
+            terms.append((-p.bulge, p.bulge_sigma_px))
         out: np.ndarray | None = None
-        for w, sigma in zip(self._weights, self.params.gel_sigmas_px, strict=True):
+        half: np.ndarray | None = None
+        small = None
+        for w, sigma in terms:
             if sigma < 6.0:
-                part = _blur(load, sigma)
+                part = np.float32(w) * _blur(load, sigma)
+                out = part if out is None else np.add(out, part, out=out)
             else:
                 small = cv2.pyrDown(load) if small is None else small
-                part = _blur_half(small, sigma, load.shape)
-            if out is None:
-                out = np.float32(w) * part
-            else:
-                out += np.float32(w) * part
+                part = np.float32(w) * _blur_small(small, sigma)
+                half = part if half is None else np.add(half, part, out=half)
+        if half is not None:
+            h, w_ = load.shape[:2]
+            up = cv2.pyrUp(half, dstsize=(w_, h))
+            out = up if out is None else np.add(out, up, out=out)
         assert out is not None  # RenderParams has at least one scale
         return out
 
@@ -805,14 +829,19 @@ class TactileRenderer:
         crest = None if target_contour_C is None else _as_crest(target_contour_C)
 
         h, contact = self.gel_indentation(dm)
+        # The image in the renderer's buffers (none of them is returned).
+        img = self._img
         if contact.any():
-            img = self.background * self.shading(h)
+            np.multiply(self.background, self.shading(h), out=img)
         else:
-            img = self.background.copy()
+            np.copyto(img, self.background)
         if p.blur_sigma_px > 0:
-            img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
-        img += cv2.transform(self._noise(img.shape), self._noise_gain)
-        rgb = np.clip(img + 0.5, 0.0, 255.0).astype(np.uint8)
+            img = cv2.GaussianBlur(
+                img, (0, 0), p.blur_sigma_px, dst=self._blurred, borderType=cv2.BORDER_REFLECT
+            )
+        img += cv2.transform(self._noise(img.shape), self._noise_gain, dst=self._noise_img)
+        img += np.float32(0.5)
+        rgb = np.clip(img, 0.0, 255.0, out=img).astype(np.uint8)
         depth = (np.float32(k.z_rest) - h).astype(np.float32)
         contour_px, s1, s2, xi = self._ground_truth(crest, depth)
         return TactileFrame(
