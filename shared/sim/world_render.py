@@ -186,13 +186,15 @@ def _piece_surface(
     v1 = min(math.ceil(rays_y.max() * k.f + k.cy) + 2, k.height)
     if u0 >= u1 or v0 >= v1:
         return
-    vv, uu = np.mgrid[v0:v1, u0:u1]
+    shape = (v1 - v0, u1 - u0)
     # float32 from here, as ridge_depth_map: nanometres at these depths, half the memory traffic.
-    rx = ((uu.ravel() - k.cx) / k.f).astype(np.float32)
-    ry = ((vv.ravel() - k.cy) / k.f).astype(np.float32)
+    rx = np.broadcast_to(((np.arange(u0, u1) - k.cx) / k.f).astype(np.float32), shape).ravel()
+    ry = np.broadcast_to(((np.arange(v0, v1) - k.cy) / k.f).astype(np.float32)[:, None], shape).ravel()
     A32, D32, inv32 = A.astype(np.float32), D.astype(np.float32), inv_len2.astype(np.float32)
     half = 0.5 * profile.width
-    left, right = half * (1.0 + profile.asymmetry), half * (1.0 - profile.asymmetry)
+    inv_left = np.float32(1.0 / (half * (1.0 + profile.asymmetry)))
+    inv_right = np.float32(1.0 / (half * (1.0 - profile.asymmetry)))
+    height = np.float32(profile.height)
 
     near_cells, guess_cells, other_cells = near.ravel(), guess.ravel(), other.ravel()
     z_eval = np.full(rx.shape, min(max(k.z_rest, lo), hi), np.float32)
@@ -218,14 +220,14 @@ def _piece_surface(
         tc = np.clip(t, 0.0, 1.0)
         zc = A32[seg, 2] + tc * D32[seg, 2]
         # In image coordinates (v down), a positive cross product is the left of the direction.
-        rho = dist / np.where(area >= 0.0, left, right)
+        rho = dist * np.where(area >= 0.0, inv_left, inv_right)
         on_ridge = rho < 1.0
-        zi = zc + profile.height * (1.0 - profile.shape_fn(rho))
+        zi = zc + height * (1.0 - profile.shape_fn(rho))
         if it == iterations - 1:
-            z = np.full(rx.shape, np.inf)
+            z = np.full(rx.shape, np.inf, np.float32)
             z[idx] = np.where(on_ridge, zi, np.inf)
             box = out[v0:v1, u0:u1]
-            np.minimum(box, z.reshape(box.shape).astype(np.float32), out=box)
+            np.minimum(box, z.reshape(shape), out=box)
         else:
             # Where a ray misses the ridge, keep evaluating near the base; clip to the ridge's span.
             z_eval = np.full(rx.shape, hi, np.float32)
