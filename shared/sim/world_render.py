@@ -197,14 +197,28 @@ def _piece_surface(
     height = np.float32(profile.height)
 
     near_cells, guess_cells, other_cells = near.ravel(), guess.ravel(), other.ravel()
-    z_eval = np.full(rx.shape, min(max(k.z_rest, lo), hi), np.float32)
-    for it in range(iterations):
-        X, Y = rx * z_eval, ry * z_eval
+    lo32, hi32 = np.float32(lo), np.float32(hi)
+    # Each ray's surface depth at its latest evaluation (inf: no ridge there) and the depth it
+    # was evaluated at. A ray's next evaluation is at the depth found (its base where it missed
+    # the ridge), clipped to the ridge's span; only the rays whose evaluation depth changed are
+    # evaluated again (the others would give the same numbers: off the ridge, most rays stay
+    # at its base).
+    surface = np.full(rx.shape, np.inf, np.float32)
+    z_eval = np.full(rx.shape, np.nan, np.float32)  # nothing evaluated yet
+    z_next = np.full(rx.shape, min(max(k.z_rest, lo), hi), np.float32)
+    for _ in range(iterations):
+        todo = np.flatnonzero(z_next != z_eval)
+        if todo.size == 0:
+            break
+        ze = z_next[todo]
+        z_eval[todo] = ze
+        X, Y = rx[todo] * ze, ry[todo] * ze
         # A ray's point off the grid lands on its border, which is no cell near the ridge.
         ci = np.clip(np.rint((X - x0) / cell), 0, nx - 1).astype(np.intp)
         cj = np.clip(np.rint((Y - y0) / cell), 0, ny - 1).astype(np.intp)
         cells = cj * nx + ci
         idx = np.flatnonzero(near_cells[cells])
+        surface[todo] = np.inf
         cells = cells[idx]
         Xs, Ys = X[idx], Y[idx]
         seg, dist, t, area = _nearest_by_walk(Xs, Ys, A32, D32, inv32, guess_cells[cells], bent)
@@ -221,17 +235,12 @@ def _piece_surface(
         zc = A32[seg, 2] + tc * D32[seg, 2]
         # In image coordinates (v down), a positive cross product is the left of the direction.
         rho = dist * np.where(area >= 0.0, inv_left, inv_right)
-        on_ridge = rho < 1.0
         zi = zc + height * (1.0 - profile.shape_fn(rho))
-        if it == iterations - 1:
-            z = np.full(rx.shape, np.inf, np.float32)
-            z[idx] = np.where(on_ridge, zi, np.inf)
-            box = out[v0:v1, u0:u1]
-            np.minimum(box, z.reshape(shape), out=box)
-        else:
-            # Where a ray misses the ridge, keep evaluating near the base; clip to the ridge's span.
-            z_eval = np.full(rx.shape, hi, np.float32)
-            z_eval[idx] = np.clip(np.where(on_ridge, zi, hi), lo, hi)
+        surface[todo[idx]] = np.where(rho < 1.0, zi, np.inf)
+        # Where a ray misses the ridge, evaluate near the base next; clip to the ridge's span.
+        z_next = np.clip(surface, lo32, hi32)  # inf -> hi
+    box = out[v0:v1, u0:u1]
+    np.minimum(box, surface.reshape(shape), out=box)
 
 
 def crest_depth_map(
