@@ -221,16 +221,24 @@ def _piece_surface(
         surface[todo] = np.inf
         cells = cells[idx]
         Xs, Ys = X[idx], Y[idx]
-        seg, dist, t, area = _nearest_by_walk(Xs, Ys, A32, D32, inv32, guess_cells[cells], bent)
+        # The walks from the second candidates ride along with the first ones (one call).
         alternative = other_cells[cells]
         second = np.flatnonzero(alternative >= 0)
+        n = idx.size
+        seg, dist, t, area = _nearest_by_walk(
+            np.concatenate([Xs, Xs[second]]),
+            np.concatenate([Ys, Ys[second]]),
+            A32,
+            D32,
+            inv32,
+            np.concatenate([guess_cells[cells], alternative[second]]),
+            bent,
+        )
         if second.size:
-            seg2, dist2, t2, area2 = _nearest_by_walk(
-                Xs[second], Ys[second], A32, D32, inv32, alternative[second], bent
-            )
-            better = dist2 < dist[second]
+            better = dist[n:] < dist[second]
             b = second[better]
-            seg[b], dist[b], t[b], area[b] = seg2[better], dist2[better], t2[better], area2[better]
+            seg[b], dist[b], t[b], area[b] = (x[n:][better] for x in (seg, dist, t, area))
+        seg, dist, t, area = seg[:n], dist[:n], t[:n], area[:n]
         tc = np.clip(t, 0.0, 1.0)
         zc = A32[seg, 2] + tc * D32[seg, 2]
         # In image coordinates (v down), a positive cross product is the left of the direction.
