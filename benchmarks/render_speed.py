@@ -10,8 +10,9 @@ depth map, ``TactileRenderer.render``), ``geometry_fps`` (a straight ridge's dep
 versions). ``baseline``: the first three of the renderer at git revision ``--baseline`` (its
 ``shared/perception/render.py`` and ``shared/sim/world_render.py``, loaded from git, on the same
 poses and depth maps; the default is the renderer before its speed-up) and ``speedup``, this
-camera's frames per second over the baseline's. Each rate is calls per second of the best of five
-runs (robust to a busy machine). ``--write`` also writes them into docs/perception.md
+camera's frames per second over the baseline's. Each rate is calls per CPU second of the process
+(one thread), the best of five runs: robust to a busy machine, whose other work a wall clock would
+count. ``--write`` also writes them into docs/perception.md
 ("render-speed" section). Run on one core:
 ``taskset -c 0 .venv/bin/python benchmarks/render_speed.py [--scenario hexagon] [--write]``.
 """
@@ -45,14 +46,15 @@ BASELINE_REV = "0d951c6d869d"
 
 
 def _rate(fn: Callable[[], object], n: int, repeats: int = 5) -> float:
-    """Calls per second, the best of ``repeats`` runs of ``n`` calls (robust to a busy machine)."""
+    """Calls per CPU second of this process (one thread), the best of ``repeats`` runs of ``n``
+    calls: what a call costs the core it runs on, whatever else shares the machine."""
     fn()  # warm up
     best = np.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(n):
             fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return n / best
 
 
