@@ -11,8 +11,8 @@ versions). ``baseline``: the first three of the renderer at git revision ``--bas
 ``shared/perception/render.py`` and ``shared/sim/world_render.py``, loaded from git, on the same
 poses and depth maps; the default is the renderer before its speed-up) and ``speedup``, this
 camera's frames per second over the baseline's. Each rate is calls per CPU second of the process
-(one thread), the best of five runs: robust to a busy machine, whose other work a wall clock would
-count. ``--write`` also writes them into docs/perception.md
+(one thread), the best of five runs, the runs of all the rates interleaved: robust to a busy
+machine, whose other work a wall clock would count. ``--write`` also writes them into docs/perception.md
 ("render-speed" section). Run on one core:
 ``taskset -c 0 .venv/bin/python benchmarks/render_speed.py [--scenario hexagon] [--write]``.
 """
@@ -45,17 +45,20 @@ DOC = ROOT / "docs" / "perception.md"
 BASELINE_REV = "0d951c6d869d"
 
 
-def _rate(fn: Callable[[], object], n: int, repeats: int = 5) -> float:
-    """Calls per CPU second of this process (one thread), the best of ``repeats`` runs of ``n``
-    calls: what a call costs the core it runs on, whatever else shares the machine."""
-    fn()  # warm up
-    best = np.inf
+def _rates(calls: dict[str, tuple[Callable[[], object], int]], repeats: int = 5) -> dict[str, float]:
+    """Calls per CPU second of this process (one thread) of each ``name: (fn, n)``, the best of
+    ``repeats`` runs of ``n`` calls, the runs of all of them interleaved (a spell of load falls on
+    them alike): what a call costs the core it runs on, whatever else shares the machine."""
+    best = dict.fromkeys(calls, np.inf)
+    for fn, _ in calls.values():
+        fn()  # warm up
     for _ in range(repeats):
-        t0 = time.process_time()
-        for _ in range(n):
-            fn()
-        best = min(best, time.process_time() - t0)
-    return n / best
+        for name, (fn, n) in calls.items():
+            t0 = time.process_time()
+            for _ in range(n):
+                fn()
+            best[name] = min(best[name], time.process_time() - t0)
+    return {name: n / best[name] for name, (_, n) in calls.items()}
 
 
 def baseline_modules(rev: str) -> tuple[types.ModuleType, types.ModuleType]:
@@ -86,15 +89,15 @@ def baseline_modules(rev: str) -> tuple[types.ModuleType, types.ModuleType]:
     return modules[0], modules[1]
 
 
-def camera_rates(
+def camera_calls(
     scenario: str,
     n_poses: int = 20,
     render_module: types.ModuleType | None = None,
     world_module: types.ModuleType | None = None,
-) -> tuple[float, float]:
-    """(frames/s, depth maps/s) of the simulated camera at poses along ``scenario``'s contour,
-    near the desired features (a little offset and yawed, pressed 1.5 mm); the renderer's
-    modules given (a baseline's) or today's."""
+) -> tuple[Callable[[], object], Callable[[], object]]:
+    """(a frame, a depth map) of the simulated camera at the next of ``n_poses`` poses along
+    ``scenario``'s contour, near the desired features (a little offset and yawed, pressed
+    1.5 mm); the renderer's modules given (a baseline's) or today's."""
     renderer_class = TactileRenderer if render_module is None else render_module.TactileRenderer
     world_renderer_class = WorldRenderer if world_module is None else world_module.WorldRenderer
     model = TactileModel()
@@ -112,9 +115,7 @@ def camera_rates(
         state["i"] = (state["i"] + 1) % len(poses)
         return poses[state["i"]]
 
-    frames = _rate(lambda: renderer.render(next_pose()), n_poses)
-    depth = _rate(lambda: renderer.depth_map(next_pose()), n_poses)
-    return frames, depth
+    return lambda: renderer.render(next_pose()), lambda: renderer.depth_map(next_pose())
 
 
 def _command() -> str:
@@ -139,23 +140,32 @@ def main() -> None:
     crest = np.array([[-0.008, 0.0005, 0.0205], [0.008, -0.0005, 0.0203]])
     profile = RidgeProfile(height=0.002, width=0.004, shape="rounded")
     depth_map = ridge_depth_map([crest], profile, k, plane_depth=0.0235)
-    geometry_fps = _rate(lambda: ridge_depth_map([crest], profile, k, plane_depth=0.0235), 20)
+    n_poses = 20
 
-    def rates(render_module: types.ModuleType | None, world_module: types.ModuleType | None) -> dict:
+    def calls(
+        prefix: str, render_module: types.ModuleType | None, world_module: types.ModuleType | None
+    ) -> dict[str, tuple[Callable[[], object], int]]:
         cls = TactileRenderer if render_module is None else render_module.TactileRenderer
         renderer = cls(k, rng=np.random.default_rng(0))
-        render_fps = _rate(lambda: renderer.render(depth_map, target_contour_C=crest), 40)
-        camera_fps, world_depth_fps = camera_rates(args.scenario, 20, render_module, world_module)
+        frame, depth = camera_calls(args.scenario, n_poses, render_module, world_module)
         return {
-            "camera_fps": round(camera_fps, 1),
-            "world_depth_fps": round(world_depth_fps, 1),
-            "render_fps": round(render_fps, 1),
+            f"{prefix}camera_fps": (frame, n_poses),
+            f"{prefix}world_depth_fps": (depth, n_poses),
+            f"{prefix}render_fps": (lambda: renderer.render(depth_map, target_contour_C=crest), 40),
         }
 
-    now = rates(None, None)
+    todo = {
+        **calls("", None, None),
+        "geometry_fps": (lambda: ridge_depth_map([crest], profile, k, plane_depth=0.0235), 20),
+    }
+    if args.baseline != "none":
+        todo.update(calls("baseline.", *baseline_modules(args.baseline)))
+    rates = {name: round(rate, 1) for name, rate in _rates(todo).items()}
+    now = {name: rates[name] for name in ("camera_fps", "world_depth_fps", "render_fps")}
+    geometry_fps = rates["geometry_fps"]
     baseline = None
     if args.baseline != "none":
-        baseline = {"rev": args.baseline, **rates(*baseline_modules(args.baseline))}
+        baseline = {"rev": args.baseline, **{name: rates[f"baseline.{name}"] for name in now}}
     report = {
         **now,
         "geometry_fps": round(geometry_fps, 1),
