@@ -67,12 +67,13 @@ def _segment_distance(
     X: np.ndarray, Y: np.ndarray, A: np.ndarray, D: np.ndarray, inv_len2: np.ndarray, seg: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(lateral distance, position t along the segment, signed area) of the points (X, Y) to the
-    segments ``seg`` (one per point) in the camera's x-y plane; t unclipped."""
-    px = X - A[seg, 0]
-    py = Y - A[seg, 1]
-    dx, dy = D[seg, 0], D[seg, 1]
+    segments ``seg`` (one per point) in the camera's x-y plane; t unclipped. ``A``, ``D``: the
+    segments' starts and vectors by coordinate (3, n), contiguous rows (cheap gathers)."""
+    px = X - A[0][seg]
+    py = Y - A[1][seg]
+    dx, dy = D[0][seg], D[1][seg]
     t = (px * dx + py * dy) * inv_len2[seg]
-    tc = np.clip(t, 0.0, 1.0)
+    tc = np.minimum(np.maximum(t, 0.0), 1.0)  # np.clip's wrapper costs more than the work here
     ex, ey = px - tc * dx, py - tc * dy
     return np.sqrt(ex * ex + ey * ey), t, dx * py - dy * px
 
@@ -90,7 +91,7 @@ def _nearest_by_walk(
     near it): rounds of moves to a closer segment, one step toward each point's foot, or across
     a bend at either end of its segment (``bent[s]``: between s and s + 1; inside a bend both
     feet may lie within their segments), until no point moves."""
-    n_seg = len(A)
+    n_seg = A.shape[1]
     seg = seg.copy()
     dist, t, area = _segment_distance(X, Y, A, D, inv_len2, seg)
 
@@ -104,7 +105,8 @@ def _nearest_by_walk(
     # Each round moves a point to a closer segment: one step toward its foot, or across a bend.
     active = np.arange(X.size)
     for _ in range(_WALK_STEPS):
-        step = np.where(t[active] < 0.0, -1, np.where(t[active] > 1.0, 1, 0))
+        t_now = t[active]
+        step = np.where(t_now < 0.0, -1, np.where(t_now > 1.0, 1, 0))
         cand = seg[active] + step
         ok = (step != 0) & (cand >= 0) & (cand < n_seg)
         moved = np.zeros(X.size, dtype=bool)
@@ -190,7 +192,8 @@ def _piece_surface(
     # float32 from here, as ridge_depth_map: nanometres at these depths, half the memory traffic.
     rx = np.broadcast_to(((np.arange(u0, u1) - k.cx) / k.f).astype(np.float32), shape).ravel()
     ry = np.broadcast_to(((np.arange(v0, v1) - k.cy) / k.f).astype(np.float32)[:, None], shape).ravel()
-    A32, D32, inv32 = A.astype(np.float32), D.astype(np.float32), inv_len2.astype(np.float32)
+    A32, D32 = (np.ascontiguousarray(v.T, np.float32) for v in (A, D))  # (3, n): rows gather fast
+    inv32 = inv_len2.astype(np.float32)
     half = 0.5 * profile.width
     inv_left = np.float32(1.0 / (half * (1.0 + profile.asymmetry)))
     inv_right = np.float32(1.0 / (half * (1.0 - profile.asymmetry)))
@@ -240,7 +243,7 @@ def _piece_surface(
             seg[b], dist[b], t[b], area[b] = (x[n:][better] for x in (seg, dist, t, area))
         seg, dist, t, area = seg[:n], dist[:n], t[:n], area[:n]
         tc = np.clip(t, 0.0, 1.0)
-        zc = A32[seg, 2] + tc * D32[seg, 2]
+        zc = A32[2][seg] + tc * D32[2][seg]
         # In image coordinates (v down), a positive cross product is the left of the direction.
         rho = dist * np.where(area >= 0.0, inv_left, inv_right)
         zi = zc + height * (1.0 - profile.shape_fn(rho))
