@@ -67,12 +67,13 @@ def _segment_distance(
     X: np.ndarray, Y: np.ndarray, A: np.ndarray, D: np.ndarray, inv_len2: np.ndarray, seg: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(lateral distance, position t along the segment, signed area) of the points (X, Y) to the
-    segments ``seg`` (one per point) in the camera's x-y plane; t unclipped."""
-    px = X - A[seg, 0]
-    py = Y - A[seg, 1]
-    dx, dy = D[seg, 0], D[seg, 1]
+    segments ``seg`` (one per point) in the camera's x-y plane; t unclipped. ``A``, ``D``: the
+    segments' starts and vectors by coordinate (3, n), contiguous rows (cheap gathers)."""
+    px = X - A[0][seg]
+    py = Y - A[1][seg]
+    dx, dy = D[0][seg], D[1][seg]
     t = (px * dx + py * dy) * inv_len2[seg]
-    tc = np.clip(t, 0.0, 1.0)
+    tc = np.minimum(np.maximum(t, 0.0), 1.0)  # np.clip's wrapper costs more than the work here
     ex, ey = px - tc * dx, py - tc * dy
     return np.sqrt(ex * ex + ey * ey), t, dx * py - dy * px
 
@@ -90,7 +91,7 @@ def _nearest_by_walk(
     near it): rounds of moves to a closer segment, one step toward each point's foot, or across
     a bend at either end of its segment (``bent[s]``: between s and s + 1; inside a bend both
     feet may lie within their segments), until no point moves."""
-    n_seg = len(A)
+    n_seg = A.shape[1]
     seg = seg.copy()
     dist, t, area = _segment_distance(X, Y, A, D, inv_len2, seg)
 
@@ -104,7 +105,8 @@ def _nearest_by_walk(
     # Each round moves a point to a closer segment: one step toward its foot, or across a bend.
     active = np.arange(X.size)
     for _ in range(_WALK_STEPS):
-        step = np.where(t[active] < 0.0, -1, np.where(t[active] > 1.0, 1, 0))
+        t_now = t[active]
+        step = np.where(t_now < 0.0, -1, np.where(t_now > 1.0, 1, 0))
         cand = seg[active] + step
         ok = (step != 0) & (cand >= 0) & (cand < n_seg)
         moved = np.zeros(X.size, dtype=bool)
@@ -186,50 +188,70 @@ def _piece_surface(
     v1 = min(math.ceil(rays_y.max() * k.f + k.cy) + 2, k.height)
     if u0 >= u1 or v0 >= v1:
         return
-    vv, uu = np.mgrid[v0:v1, u0:u1]
+    shape = (v1 - v0, u1 - u0)
     # float32 from here, as ridge_depth_map: nanometres at these depths, half the memory traffic.
-    rx = ((uu.ravel() - k.cx) / k.f).astype(np.float32)
-    ry = ((vv.ravel() - k.cy) / k.f).astype(np.float32)
-    A32, D32, inv32 = A.astype(np.float32), D.astype(np.float32), inv_len2.astype(np.float32)
+    rx = np.broadcast_to(((np.arange(u0, u1) - k.cx) / k.f).astype(np.float32), shape).ravel()
+    ry = np.broadcast_to(((np.arange(v0, v1) - k.cy) / k.f).astype(np.float32)[:, None], shape).ravel()
+    A32, D32 = (np.ascontiguousarray(v.T, np.float32) for v in (A, D))  # (3, n): rows gather fast
+    inv32 = inv_len2.astype(np.float32)
     half = 0.5 * profile.width
-    left, right = half * (1.0 + profile.asymmetry), half * (1.0 - profile.asymmetry)
+    inv_left = np.float32(1.0 / (half * (1.0 + profile.asymmetry)))
+    inv_right = np.float32(1.0 / (half * (1.0 - profile.asymmetry)))
+    height = np.float32(profile.height)
 
     near_cells, guess_cells, other_cells = near.ravel(), guess.ravel(), other.ravel()
-    z_eval = np.full(rx.shape, min(max(k.z_rest, lo), hi), np.float32)
-    for it in range(iterations):
-        X, Y = rx * z_eval, ry * z_eval
+    lo32, hi32 = np.float32(lo), np.float32(hi)
+    # Each ray's surface depth at its latest evaluation (inf: no ridge there) and the depth it
+    # was evaluated at. A ray's next evaluation is at the depth found (its base where it missed
+    # the ridge), clipped to the ridge's span; only the rays whose evaluation depth changed are
+    # evaluated again (the others would give the same numbers: off the ridge, most rays stay
+    # at its base).
+    surface = np.full(rx.shape, np.inf, np.float32)
+    z_eval = np.full(rx.shape, np.nan, np.float32)  # nothing evaluated yet
+    z_next = np.full(rx.shape, min(max(k.z_rest, lo), hi), np.float32)
+    for _ in range(iterations):
+        todo = np.flatnonzero(z_next != z_eval)
+        if todo.size == 0:
+            break
+        ze = z_next[todo]
+        z_eval[todo] = ze
+        X, Y = rx[todo] * ze, ry[todo] * ze
         # A ray's point off the grid lands on its border, which is no cell near the ridge.
         ci = np.clip(np.rint((X - x0) / cell), 0, nx - 1).astype(np.intp)
         cj = np.clip(np.rint((Y - y0) / cell), 0, ny - 1).astype(np.intp)
         cells = cj * nx + ci
         idx = np.flatnonzero(near_cells[cells])
+        surface[todo] = np.inf
         cells = cells[idx]
         Xs, Ys = X[idx], Y[idx]
-        seg, dist, t, area = _nearest_by_walk(Xs, Ys, A32, D32, inv32, guess_cells[cells], bent)
+        # The walks from the second candidates ride along with the first ones (one call).
         alternative = other_cells[cells]
         second = np.flatnonzero(alternative >= 0)
+        n = idx.size
+        seg, dist, t, area = _nearest_by_walk(
+            np.concatenate([Xs, Xs[second]]),
+            np.concatenate([Ys, Ys[second]]),
+            A32,
+            D32,
+            inv32,
+            np.concatenate([guess_cells[cells], alternative[second]]),
+            bent,
+        )
         if second.size:
-            seg2, dist2, t2, area2 = _nearest_by_walk(
-                Xs[second], Ys[second], A32, D32, inv32, alternative[second], bent
-            )
-            better = dist2 < dist[second]
+            better = dist[n:] < dist[second]
             b = second[better]
-            seg[b], dist[b], t[b], area[b] = seg2[better], dist2[better], t2[better], area2[better]
+            seg[b], dist[b], t[b], area[b] = (x[n:][better] for x in (seg, dist, t, area))
+        seg, dist, t, area = seg[:n], dist[:n], t[:n], area[:n]
         tc = np.clip(t, 0.0, 1.0)
-        zc = A32[seg, 2] + tc * D32[seg, 2]
+        zc = A32[2][seg] + tc * D32[2][seg]
         # In image coordinates (v down), a positive cross product is the left of the direction.
-        rho = dist / np.where(area >= 0.0, left, right)
-        on_ridge = rho < 1.0
-        zi = zc + profile.height * (1.0 - profile.shape_fn(rho))
-        if it == iterations - 1:
-            z = np.full(rx.shape, np.inf)
-            z[idx] = np.where(on_ridge, zi, np.inf)
-            box = out[v0:v1, u0:u1]
-            np.minimum(box, z.reshape(box.shape).astype(np.float32), out=box)
-        else:
-            # Where a ray misses the ridge, keep evaluating near the base; clip to the ridge's span.
-            z_eval = np.full(rx.shape, hi, np.float32)
-            z_eval[idx] = np.clip(np.where(on_ridge, zi, hi), lo, hi)
+        rho = dist * np.where(area >= 0.0, inv_left, inv_right)
+        zi = zc + height * (1.0 - profile.shape_fn(rho))
+        surface[todo[idx]] = np.where(rho < 1.0, zi, np.inf)
+        # Where a ray misses the ridge, evaluate near the base next; clip to the ridge's span.
+        z_next = np.clip(surface, lo32, hi32)  # inf -> hi
+    box = out[v0:v1, u0:u1]
+    np.minimum(box, surface.reshape(shape), out=box)
 
 
 def crest_depth_map(
