@@ -158,6 +158,7 @@ def run(
     from services.graph import load_graph
     from services.safety_limits import task_bounds
     from services.tools.provenance import machine_info
+    from shared.access import OPERATOR_USER
     from shared.bus import AliveWatcher, open_session, request, subscribe_robot
 
     n = repeats or (LONG_REPEATS if long else SHORT_REPEATS)
@@ -176,22 +177,27 @@ def run(
         try:
             if up.wait_for("every service is up", timeout_s=300.0) is None:
                 why = "the pipeline did not come up"
-            # As the logger: it may read every stream, and command nothing.
-            with open_session(up.tool_graph.bus, "tool", user="logger") as session:
+            # Watching as the logger (it may read every stream, and command nothing); resuming as
+            # the operator, whom alone the router lets ask for a resume.
+            with (
+                open_session(up.tool_graph.bus, "tool", user="logger") as session,
+                open_session(up.tool_graph.bus, "tool", user=OPERATOR_USER) as operator,
+            ):
                 subscribers = [
                     subscribe_robot(session, graph.robot, watch.on_sample, pattern=p)
                     for p in ("bridge/applied_twist", "controller/twist")
                 ]
                 alive = AliveWatcher(session, graph.robot)
                 try:
-                    if why is None and not _first_motion(watch, session, graph.robot, resume, request):
+                    if why is None and not _first_motion(watch, operator, graph.robot, resume, request):
                         why = "the arm never moved"
                     for _ in range(n if why is None else 0):
                         for name in names:
                             for sig in SIGNALS:
-                                faults.append(
-                                    _fault(up, watch, alive, session, graph.robot, name, sig, resume, request)
+                                fault = _fault(
+                                    up, watch, alive, operator, graph.robot, name, sig, resume, request
                                 )
+                                faults.append(fault)
                                 if faults[-1].get("why"):
                                     why = f"{name} {sig.name}: {faults[-1]['why']}"
                                     break
@@ -249,18 +255,30 @@ def _resume(session: Any, robot: str, request: Any, timeout_s: float) -> dict[st
     return request_resume(lambda service, name: request(session, robot, service, name, timeout_s))
 
 
-def _first_motion(watch: Watch, session: Any, robot: str, resume: str, request: Any) -> bool:
-    """Whether the arm moves (on_request: once asked to, as an operator would at the start)."""
+def _motion_after(
+    watch: Watch, session: Any, robot: str, resume: str, request: Any, after_ns: int
+) -> tuple[int | None, str | None]:
+    """The first motion after ``after_ns`` (on_request: asking for a resume until it comes, as an
+    operator would: a restarted service may not answer yet, or its first estimate not be fresh,
+    on a loaded machine), and the last resume's error."""
     deadline = time.monotonic() + FAULT_TIMEOUT_S
+    error = None
     while time.monotonic() < deadline:
         if resume == "on_request":
             try:
-                _resume(session, robot, request, 2.0)
-            except Exception:  # not answering yet: asked again
-                pass
-        if watch.wait_motion_after(0, 2.0) is not None:
-            return True
-    return False
+                _resume(session, robot, request, 5.0)
+                error = None
+            except Exception as failed:  # not answering yet: asked again
+                error = f"{type(failed).__name__}: {failed}"
+        moved = watch.wait_motion_after(after_ns, 2.0)
+        if moved is not None:
+            return moved, None
+    return None, error
+
+
+def _first_motion(watch: Watch, session: Any, robot: str, resume: str, request: Any) -> bool:
+    """Whether the arm moves (on_request: once asked to, as an operator would at the start)."""
+    return _motion_after(watch, session, robot, resume, request, 0)[0] is not None
 
 
 def _safety(level: str) -> dict[str, Any]:
@@ -303,12 +321,10 @@ def _fault(
         early = watch.last_motion_ns > t_fault + 500_000_000 and name != "logger"
         entry["moved_before_resume"] = early
         t_ask = time.time_ns()
-        try:
-            _resume(session, robot, request, 5.0)
-        except Exception as error:  # the controller may still be starting
-            entry["resume_error"] = f"{type(error).__name__}: {error}"
-        moved = watch.wait_motion_after(t_ask, FAULT_TIMEOUT_S)
-        entry["moved_after_resume_s"] = None if moved is None else round((moved - t_ask) / 1e9, 3)
+        moved, error = _motion_after(watch, session, robot, resume, request, t_ask)
+        if moved is None:
+            return {**entry, "why": "no motion after the operator's resume", "resume_error": error}
+        entry["moved_after_resume_s"] = round((moved - t_ask) / 1e9, 3)
         return entry
     moved = watch.wait_motion_after(t_ready if name != "logger" else t_fault, FAULT_TIMEOUT_S)
     if moved is None:
