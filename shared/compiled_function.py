@@ -3,11 +3,11 @@
 Calling a CasADi function with numpy arguments converts every argument and result to and from
 CasADi's DM, some 20-40 us an argument, which is most of the cost of a small function (the
 simulated arm's step: ~200 us a call, ~5 us here; the EKF's RK4 step likewise). Here the function
-is generated as C by CasADi, compiled once with gcc into a library cached under
-``shared.controllers.codegen.cache_dir()`` (keyed by the source, the compiler command and
-CasADi's version), loaded with ctypes, and called on buffers allocated once: arguments are
-copied in (column-major, as CasADi stores matrices), results copied out as new numpy arrays of the
-function's output shapes (2-D, like ``np.asarray`` of a DM), sparse outputs filled in dense.
+is generated as C by CasADi and compiled once with gcc into a library cached on disk
+(``shared.codegen.compile_library``: keyed by the source, the compiler command and CasADi's
+version), loaded with ctypes, and called on buffers allocated once: arguments are copied in
+(column-major, as CasADi stores matrices), results copied out as new numpy arrays of the function's
+output shapes (2-D, like ``np.asarray`` of a DM), sparse outputs filled in dense.
 
 ``CompiledFunction.build(fn)`` is None (logged once) where no library can be built or loaded:
 the caller keeps the CasADi function. Not thread-safe (one set of buffers): one per thread.
@@ -17,45 +17,17 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
-import subprocess
 from collections.abc import Sequence
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from shared.controllers.codegen import DEFAULT_FLAGS, build_library, cache_dir, report_once
+from shared.codegen import DEFAULT_FLAGS, compile_library, report_once
 
 _Doubles = ctypes.POINTER(ctypes.c_double)
 _Pointers = ctypes.POINTER(_Doubles)
 _Ints = ctypes.POINTER(ctypes.c_longlong)  # casadi_int: long long int in CasADi's generated code
-
-
-def compile_library(
-    fn: ca.Function,
-    compiler: str = "gcc",
-    flags: Sequence[str] = DEFAULT_FLAGS,
-    fallback: str = "interpreted CasADi functions",
-) -> Path | None:
-    """The function as C in a shared library (built once, cached), or None (logged once, naming
-    ``fallback``, what the caller does instead)."""
-    generator = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
-    generator.add(fn)
-    source = generator.dump()
-    command = [compiler, *flags, "-fPIC", "-shared"]
-    key = hashlib.sha256("\0".join([ca.__version__, *command, source]).encode()).hexdigest()[:20]
-    library = cache_dir() / f"vbt_{fn.name()}_{key}.so"
-    if not library.exists():
-        try:
-            library.parent.mkdir(parents=True, exist_ok=True)
-            build_library(source, command, [], library)
-        except (OSError, subprocess.SubprocessError) as exc:
-            lines = str(exc).strip().splitlines()
-            reason = lines[-1] if lines else repr(exc)
-            report_once((compiler, reason), f"code generation off ({compiler}: {reason}); using {fallback}")
-            return None
-    return library
 
 
 @functools.cache

@@ -45,16 +45,22 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from shared.tactile_model import N_INPUTS, N_STATES, S1, S2, XI, TactileModel
+from shared.estimator_codegen import compiled_features, compiled_propagate
+from shared.tactile_model import (
+    BETA_INDEX,
+    CURVATURE_INDEX,
+    INFORMATIVE,
+    N_AUG,
+    N_INPUTS,
+    N_MEASUREMENTS,
+    N_STATES,
+    S1,
+    S2,
+    U_INDICES,
+    XI,
+    TactileModel,
+)
 
-N_MEASUREMENTS = 6  # y = (s1, s2)
-# Indices of u1, u2 in x and y: pinned to the image columns.
-U_INDICES = (0, 3)
-# The informative measurement components (v, Z of each point).
-INFORMATIVE = (1, 2, 4, 5)
-BETA_INDEX = XI.start + 1
-CURVATURE_INDEX = N_STATES  # the filter's own state: x_aug = (s1, s2, xi, kappa)
-N_AUG = N_STATES + 1
 _TIME_EPS = 1e-9  # [s] two time stamps closer than this are the same instant
 MIN_POINT_SPREAD_PX = 20.0  # measured points closer than this in u are unusable [px]
 
@@ -360,9 +366,6 @@ class FeatureEKF:
         _, dE_ds = self._features_fn(x[0:6])
         self._step_fn = ca.Function("ekf_step", [x, nu, dt], [x_next, A, A_curvature, B, dE_ds])
         if config.codegen:
-            # Here: that module imports this one.
-            from shared.estimator_codegen import compiled_features, compiled_propagate
-
             fast = compiled_propagate(self)
             if fast is not None:
                 self._propagate = fast  # type: ignore[method-assign]

@@ -25,8 +25,9 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
-from shared.compiled_function import CompiledFunction, compile_library, load_library
-from shared.tactile_model import N_INPUTS, N_STATES, XI
+from shared.codegen import compile_library
+from shared.compiled_function import CompiledFunction, load_library
+from shared.tactile_model import BETA_INDEX, CURVATURE_INDEX, N_AUG, N_INPUTS, N_STATES, U_INDICES, XI
 
 if TYPE_CHECKING:
     from shared.estimator import FeatureEKF
@@ -37,8 +38,6 @@ Propagate = Callable[[np.ndarray, np.ndarray, np.ndarray, float], tuple[np.ndarr
 def propagate_function(ekf: FeatureEKF) -> ca.Function:
     """``ekf_propagate(x, P, nu, h, parameters) -> (x_next, P_next)``: ``FeatureEKF._propagate``
     with the tactile model of ``ekf`` and the config in ``parameters`` (:func:`parameters`)."""
-    from shared.estimator import BETA_INDEX, CURVATURE_INDEX, N_AUG, U_INDICES
-
     x = ca.SX.sym("x", N_AUG)
     P = ca.SX.sym("P", N_AUG, N_AUG)
     nu = ca.SX.sym("nu", N_INPUTS)

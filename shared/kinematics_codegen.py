@@ -17,7 +17,8 @@ import math
 import casadi as ca
 import numpy as np
 
-from shared.compiled_function import CompiledFunction, compile_library, load_library
+from shared.codegen import compile_library
+from shared.compiled_function import CompiledFunction, load_library
 from shared.kinematics import N_JOINTS, Gen3Kinematics, Gen3Parameters
 
 

@@ -33,6 +33,15 @@ FEATURE_NAMES = ("r", "beta", "alpha", "delta")
 S1 = slice(0, 3)
 S2 = slice(3, 6)
 XI = slice(6, 10)
+BETA_INDEX = XI.start + 1
+N_MEASUREMENTS = 6  # y = (s1, s2)
+# Indices of u1, u2 in x and y: pinned to the image columns.
+U_INDICES = (0, 3)
+# The informative measurement components (v, Z of each point).
+INFORMATIVE = (1, 2, 4, 5)
+# The estimator's augmented state x_aug = (s1, s2, xi, kappa): the contour's curvature after x.
+CURVATURE_INDEX = N_STATES
+N_AUG = N_STATES + 1
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,5 @@
 """VBT-MPC's code generation: compiled and interpreted paths agree, the fallback without a
-compiler, the library cache (shared/controllers/codegen.py)."""
+compiler, the library cache (shared/codegen.py, shared/controllers/codegen.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from shared.controllers import codegen, make_controller
+from shared import codegen
+from shared.controllers import codegen as controller_codegen
+from shared.controllers import make_controller
 from shared.controllers.base import ControllerError
 from shared.controllers.vbt_mpc import TWIST_SCALES, VbtMpc, VbtMpcConfig
 from shared.tactile_model import XI, TactileModel
@@ -145,13 +147,13 @@ def test_hpipm_options_start_from_hpipm_defaults() -> None:
             "}",
         ]
     )
-    patched = codegen._init_hpipm_options(source)
+    patched = controller_codegen._init_hpipm_options(source)
     lines = patched.splitlines()
     assert lines[1] == "  struct casadi_hpipm_prob p;"
     assert lines[2] == "  d_ocp_qp_ipm_arg_set_default((enum hpipm_mode) 0, &p.hpipm_options);"
     assert lines[3:] == source.splitlines()[2:]  # CasADi's own settings follow, unchanged
     other = "int g() { return 0; }"
-    assert codegen._init_hpipm_options(other) == other
+    assert controller_codegen._init_hpipm_options(other) == other
 
 
 def test_codegen_settings_are_checked() -> None:

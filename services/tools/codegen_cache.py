@@ -2,7 +2,7 @@
 
 The image's build stage runs this with a C compiler (deploy/Dockerfile): it builds the graph's
 nodes (the MPC, the EKF, the simulated arm: each compiles its generated C into
-``shared.controllers.codegen.cache_dir()``) and runs them for ``--seconds`` of simulated time, so
+``shared.codegen.cache_dir()``) and runs them for ``--seconds`` of simulated time, so
 that what compiles on first use compiles too. The runtime image copies the cache and carries no
 compiler; the libraries' names are keyed by their source, so the services load them as built.
 
@@ -18,7 +18,7 @@ import sys
 
 from services.graph import GraphConfig, load_graph
 from services.tools.run import SimTrial
-from shared.controllers.codegen import cache_dir
+from shared.codegen import cache_dir
 
 SLOW_PATH_TEXT = ("code generation off", "compiled HPIPM off")
 

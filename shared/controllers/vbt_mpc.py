@@ -44,7 +44,7 @@ Solvers (``VbtMpcConfig.solver``):
 
 Speed (``VbtMpcConfig.codegen``, on by default). An RTI step is one QP: its data (25 RK4 steps
 and their Jacobians, put into the sparse constraint matrix) and HPIPM's solve. With a C compiler
-both are generated as C by CasADi and compiled into one library (shared/controllers/codegen.py,
+both are generated as C by CasADi and compiled into one library (shared/codegen.py,
 cached on disk), so a step is one call from Python with numbers in and the solution out; without
 one, or if compiling fails, the same functions run interpreted (one log line says so). HPIPM's
 "speed" mode needs 4 to 13 interior-point iterations a QP from the shifted solution ("speed_abs",
@@ -66,6 +66,7 @@ from typing import ClassVar
 import casadi as ca
 import numpy as np
 
+from shared.codegen import compile_functions, report_once
 from shared.controllers.base import (
     FEATURE_SCALES,
     Controller,
@@ -74,7 +75,7 @@ from shared.controllers.base import (
     _floats,
     _six_floats,
 )
-from shared.controllers.codegen import compile_functions, compile_hpipm_function, report_once
+from shared.controllers.codegen import compile_hpipm_function
 from shared.tactile_model import N_INPUTS, N_STATES, TactileModel
 
 SOLVERS = ("rti", "sqp", "ipopt")
@@ -159,7 +160,7 @@ class VbtMpcConfig(ControllerConfig):
     # Compile the QP's data (the stage linearisations and the constraint matrix) and, with HPIPM,
     # its solve to C: 0.7 ms median a step against 1.6 interpreted. Needs a C compiler; without
     # one (or if compiling fails) the interpreted functions are used, with one log line. Libraries
-    # are cached (shared/controllers/codegen.py). codegen=False, hpipm_mode="speed" is the MPC as
+    # are cached (shared/codegen.py). codegen=False, hpipm_mode="speed" is the MPC as
     # it was before code generation, to 1e-7 in its twists.
     codegen: bool = True
     codegen_compiler: str = "gcc"

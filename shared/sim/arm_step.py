@@ -22,7 +22,8 @@ import math
 import casadi as ca
 import numpy as np
 
-from shared.compiled_function import compile_library, load_library
+from shared.codegen import compile_library
+from shared.compiled_function import load_library
 from shared.kinematics import N_JOINTS, Gen3Parameters
 from shared.kinematics_codegen import sensor_pose_and_jacobian
 
