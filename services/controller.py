@@ -50,14 +50,31 @@ ControllerName = Literal["vbt-mpc", "ibvs", "decoupled"]
 assert set(ControllerName.__args__) == set(CONTROLLERS)  # type: ignore[attr-defined]
 
 
+_SAFETY = SafetyConfig()  # the safety rules' defaults, which the graph's section takes
+
+
 class SafetySection(Strict):
-    contact_band_m: tuple[float, float] = (0.0182, 0.022)
-    band_margin_m: float = Field(0.5e-3, ge=0.0)
-    max_missing_frames: int = Field(3, ge=1)
-    max_measurement_age_s: float = Field(0.35, gt=0.0)
+    """The graph's ``[controller.safety]``: :class:`SafetyConfig` with units in its keys and the
+    estimate's age in control periods."""
+
+    contact_band_m: tuple[float, float] = _SAFETY.contact_band
+    band_margin_m: float = Field(_SAFETY.band_margin, ge=0.0)
+    max_missing_frames: int = Field(_SAFETY.max_missing_frames, ge=1)
+    max_measurement_age_s: float = Field(_SAFETY.max_measurement_age_s, gt=0.0)
     max_estimate_periods: int = Field(3, ge=1)  # control periods without an estimate
     # Resuming by itself is for simulation: a graph that does not say so waits for `vbt resume`.
-    resume: Literal["auto", "on_request"] = "on_request"
+    resume: Literal["auto", "on_request"] = _SAFETY.resume
+
+    def safety_config(self, rate_hz: float) -> SafetyConfig:
+        """The safety rules for a controller stepping at ``rate_hz``."""
+        return SafetyConfig(
+            contact_band=self.contact_band_m,
+            band_margin=self.band_margin_m,
+            max_missing_frames=self.max_missing_frames,
+            max_measurement_age_s=self.max_measurement_age_s,
+            max_estimate_age_s=self.max_estimate_periods / rate_hz,
+            resume=self.resume,
+        )
 
 
 class LatencyGovernorSection(Strict):
@@ -110,17 +127,7 @@ class ControllerNode(Node):
         super().__init__(config.rate_hz, config.inputs)
         self.config = config
         self.controller = controller
-        s = config.safety
-        self.safety = SafetyMonitor(
-            SafetyConfig(
-                contact_band=s.contact_band_m,
-                band_margin=s.band_margin_m,
-                max_missing_frames=s.max_missing_frames,
-                max_measurement_age_s=s.max_measurement_age_s,
-                max_estimate_age_s=s.max_estimate_periods / config.rate_hz,
-                resume=s.resume,
-            )
-        )
+        self.safety = SafetyMonitor(config.safety.safety_config(config.rate_hz))
         g = config.latency_governor
         on = g.enabled
         self.governor = LatencyGovernor(
@@ -304,6 +311,6 @@ def build(graph: GraphConfig, model: TactileModel | None = None) -> ControllerNo
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node
+    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
 
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

@@ -51,9 +51,14 @@ class Verdict(enum.StrEnum):
     WAIT = "wait"
 
 
+# The paper's contact band on delta [m]: the safety stop's (with a margin) and VBT-MPC's soft
+# constraint (shared/controllers/vbt_mpc.py).
+CONTACT_BAND_M = (0.0182, 0.022)
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
-    contact_band: tuple[float, float] = (0.0182, 0.022)  # delta [m], the paper's
+    contact_band: tuple[float, float] = CONTACT_BAND_M  # delta [m]
     band_margin: float = 0.5e-3  # tolerated excursion beyond the band before stopping [m]
     max_missing_frames: int = 3  # consecutive frames without a contour
     max_measurement_age_s: float = 0.35  # about 5 frames at 15 Hz, latency included

@@ -37,6 +37,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from services.bridge import ARMS
+from services.graph import load_graph
+from services.segmenter import SegmenterConfig, build_segmenter
+from services.sensor import build_sensor, command_line_source, load_colour_model
+from services.tools.perception_cli import read_rgb
 from shared.calibration import (
     BallPress,
     ContactBand,
@@ -48,6 +53,12 @@ from shared.calibration import (
     fit_ball_presses,
     solve_mount,
 )
+from shared.kinematics import Gen3Kinematics, Gen3Parameters, rotation_vector
+from shared.messages import Header, JointState
+from shared.perception.depth_from_rgb import depth_from_rgb
+from shared.perception.extractors import normalise_depth
+from shared.perception.lines import line_to_features
+from shared.safety import CONTACT_BAND_M
 from shared.tactile_model import SensorIntrinsics, TactileModel
 
 REAL_ROBOT_GRAPH = "real-robot.toml"
@@ -102,22 +113,17 @@ def no_prompt(text: str) -> None:
 
 
 def _graph(args: argparse.Namespace) -> Any:
-    from services.graph import load_graph
     from vbt_config import CONFIG_DIR
 
     path = args.config or CONFIG_DIR / REAL_ROBOT_GRAPH
     graph = load_graph(path)
     if getattr(args, "source", None):
-        from services.sensor import command_line_source
-
         graph = graph.with_changes(source=command_line_source(args.source))
     return graph
 
 
 def make_camera(graph: Any) -> Any:
     """The graph's tactile camera (``[sensor] source``), not connected."""
-    from services.sensor import build_sensor
-
     sim = graph.simulation
     trial, seed = (sim.trial, sim.seed) if sim is not None else (1, 0)
     return build_sensor(graph.sensor, graph.scenario(), seed, trial).camera
@@ -125,23 +131,17 @@ def make_camera(graph: Any) -> Any:
 
 def make_arm(graph: Any) -> Any:
     """The graph's arm (``[bridge] arm``), not connected."""
-    from services.bridge import ARMS
-
     return ARMS[graph.bridge.arm](graph)
 
 
 def tool_kinematics(graph: Any) -> Any:
     """The Gen3 ending at the tool frame T (the robot's tool configuration T_FT)."""
-    from shared.kinematics import Gen3Kinematics, Gen3Parameters
-
     T_FT = graph.bridge.kortex.T_FT
     return Gen3Kinematics(Gen3Parameters(flange_to_sensor=tuple(map(tuple, T_FT.tolist()))))
 
 
 def sensor_kinematics(graph: Any) -> Any:
     """The Gen3 ending at the sensor frame C, as the graph's arm has it."""
-    from shared.kinematics import Gen3Kinematics
-
     return graph.bridge.kortex.kinematics() if graph.bridge.arm == "kortex" else Gen3Kinematics()
 
 
@@ -176,8 +176,6 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
 
 
 def _read_png(path: Path) -> np.ndarray:
-    from services.tools.perception_cli import read_rgb
-
     try:
         return read_rgb(path)
     except ValueError as error:
@@ -363,10 +361,6 @@ class Measurer:
     def features(
         self, rgb: np.ndarray, depth: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        from shared.perception.depth_from_rgb import depth_from_rgb
-        from shared.perception.extractors import normalise_depth
-        from shared.perception.lines import line_to_features
-
         if depth is None:
             if self.background is None:
                 raise BringupError("depth from RGB needs the background (the untouched gel)")
@@ -378,9 +372,6 @@ class Measurer:
 
 
 def make_measurer(graph: Any, method: str | None, model: TactileModel) -> Measurer:
-    from services.segmenter import SegmenterConfig, build_segmenter
-    from services.sensor import load_colour_model
-
     config = graph.segmenter if method is None else SegmenterConfig(method=method)
     node = build_segmenter(config, model)
     return Measurer(node.extractor, load_colour_model(graph.sensor.colour_model), model)
@@ -394,8 +385,6 @@ def read_frame(camera: Any, clock: Any) -> tuple[np.ndarray, np.ndarray | None] 
 
 
 def _joint_state(q: np.ndarray, q_dot: np.ndarray, t: float) -> Any:
-    from shared.messages import Header, JointState
-
     return JointState(header=Header(stamp_ns=int(t * 1e9), frame_id="base"), q=q, q_dot=q_dot)
 
 
@@ -519,8 +508,6 @@ def _set_key(text: str, table: str, key: str, value: str) -> str | None:
 def write_config(path: Path, changes: list[tuple[str, str, str]]) -> None:
     """Set each (table, key, value) in the graph file, check the result loads, keep the old one
     as FILE.bak; BringupError (the file untouched) otherwise."""
-    from services.graph import load_graph
-
     text = path.read_text(encoding="utf-8")
     new = text
     for table, key, value in changes:
@@ -629,7 +616,11 @@ def _print_band(band: ContactBand, record: PressRecord, controller: str) -> None
         f"({band.end}); delta follows the press at {-band.slope:.2f} mm per mm, residual "
         f"{band.residual_rms_m * 1e6:.0f} um RMS"
     )
-    print(f"measured band: {lo * 1e3:.3f} <= delta <= {hi * 1e3:.3f} mm (the paper's: 18.2 to 22.0 mm)")
+    paper_lo, paper_hi = CONTACT_BAND_M
+    print(
+        f"measured band: {lo * 1e3:.3f} <= delta <= {hi * 1e3:.3f} mm "
+        f"(the paper's: {paper_lo * 1e3:.1f} to {paper_hi * 1e3:.1f} mm)"
+    )
     for w in band.warnings:
         print(f"warning: {w}")
     print("suggested keys for the graph:\n" + band_snippet(band, controller), end="")
@@ -720,8 +711,6 @@ def _matrix_toml(T: np.ndarray) -> str:
 
 
 def describe_mount(fit: MountFit, T_guess: np.ndarray) -> str:
-    from shared.kinematics import rotation_vector
-
     dp = (fit.T_TC[:3, 3] - T_guess[:3, 3]) * 1e3
     dw = np.degrees(rotation_vector(T_guess[:3, :3].T @ fit.T_TC[:3, :3]))
     se = fit.std_error

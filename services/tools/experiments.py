@@ -20,7 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from services.graph import FEATURE_GRAPH, load_graph
 from services.tools.cluster import ClusterError, add_cluster_argument, trial_executor
+from services.tools.provenance import write_section
+from services.tools.run import run_trials, summary_json
+from shared.safety import CONTACT_BAND_M
 from shared.sim.tuning import PAPER_RMSE
 
 EVALUATION_SEED = 0
@@ -37,9 +41,7 @@ class RunSpec:
 def _run(spec: RunSpec, out: Path, measurement_model: str | None = None) -> dict:
     """One `vbt run` (in a worker process): its summary, with figures under out/runs/;
     ``measurement_model`` ("measured" or "white") replaces the scenarios' own."""
-    from services.graph import FEATURE_GRAPH, load_graph
-    from services.tools.figures import write_trial_figures
-    from services.tools.run import run_trials, summary_json
+    from services.tools.figures import write_trial_figures  # matplotlib: not for `vbt --help`
 
     graph = None
     if measurement_model is not None:
@@ -106,13 +108,14 @@ def straight_edge(summaries: list[dict]) -> tuple[dict, str]:
         "[% of v_max] | RMSE r [mm] | RMSE β [rad] |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    band_lo, band_hi = CONTACT_BAND_M
     for s in summaries:
         t = s["trials"][0]
         lo, hi = t["delta_range_m"]
         speed = None if t["mean_forward_speed"] is None else t["mean_forward_speed"] / s["vmax"]
         rows.append(
             f"| {s['controller']} | {t['end_reason']} | {_fmt(t['settling_time_s'])} | "
-            f"{lo * 1e3:.2f} – {hi * 1e3:.2f} | {'yes' if 0.0182 <= lo and hi <= 0.022 else 'no'} | "
+            f"{lo * 1e3:.2f} – {hi * 1e3:.2f} | {'yes' if band_lo <= lo and hi <= band_hi else 'no'} | "
             f"{_fmt(speed, 100, 1)} | {t['rmse']['r'] * 1e3:.3f} | {t['rmse']['beta']:.3f} |"
         )
     return {"runs": summaries}, "\n".join(rows)
@@ -285,8 +288,6 @@ def write_page(results: Path, page: Path, measurement_model: str | None, command
     """Put results.md's tables into ``page`` as the block of their measurement model, under the
     provenance header for ``command``; the rest of the page (the other model's block, the text
     around) is kept as it is."""
-    from services.tools.provenance import write_section
-
     model = measurement_model or "measured"
     tables = results.read_text().strip()
     if not tables:

@@ -76,6 +76,7 @@ from shared.controllers.base import (
     _six_floats,
 )
 from shared.controllers.codegen import compile_hpipm_function
+from shared.safety import CONTACT_BAND_M
 from shared.tactile_model import N_INPUTS, N_STATES, TactileModel
 
 SOLVERS = ("rti", "sqp", "ipopt")
@@ -129,7 +130,7 @@ class VbtMpcConfig(ControllerConfig):
     Q_terminal: tuple[float, ...] = _q_over(FEATURE_SCALES, (10.0, 10.0, 10.0, 10.0))
     R: tuple[float, ...] = (1e4, 4e4, 4e4, 1.0, 4.0, 0.0)
     R_delta: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 4e2)
-    delta_band: tuple[float, ...] = (0.0182, 0.022)  # contact band on delta [m]
+    delta_band: tuple[float, ...] = CONTACT_BAND_M  # contact band on delta [m]
     image_margin_px: float = 20.0  # the points' v stays this far inside the image [px]
     depth_range: tuple[float, ...] = (0.0172, 0.023)  # sane range of the points' Z [m]
     # Slack units (delta, v, Z): 1 mm, 10 px, 1 mm; penalties per unit and stage (a feature error of
