@@ -15,20 +15,17 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from services.graph import SERVICES, GraphConfig, load_graph, node_class
+from services.ros2 import access_keys
 from shared.access import ROS2_SERVICE, Ros2Keys, ServiceWiring, SubjectKind, acl_config, users
 from shared.credentials import credentials_path, write_credentials
-
-if TYPE_CHECKING:
-    from services.graph import GraphConfig
 
 
 def graph_wiring(graph: GraphConfig) -> dict[str, ServiceWiring]:
     """What each service of the graph reads: its ports' sources (the graph's rewiring included)
     that a service of the graph publishes, and, for a recorder, everything."""
-    from services.graph import node_class
-
     streams = graph.stream_types
     wiring: dict[str, ServiceWiring] = {}
     for name in graph.nodes:
@@ -51,7 +48,6 @@ def ros2_keys(graph: GraphConfig) -> Ros2Keys | None:
     """The ROS 2 keys of the graph's ros2 service, None where the graph has none."""
     if ROS2_SERVICE not in graph.nodes:
         return None
-    from services.ros2 import access_keys
 
     keys = access_keys(graph)
     return Ros2Keys(
@@ -151,8 +147,6 @@ def with_live_credentials(graph: GraphConfig) -> GraphConfig:
 
 
 def cmd_credentials(args: argparse.Namespace) -> int:
-    from services.graph import SERVICES, load_graph
-
     try:
         names = list(load_graph(args.config).nodes) if args.config else list(SERVICES)
     except ValueError as error:

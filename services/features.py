@@ -154,6 +154,6 @@ def build(graph: GraphConfig, model: TactileModel | None = None) -> FeaturesNode
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node
+    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
 
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

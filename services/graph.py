@@ -23,6 +23,18 @@ from typing import Any
 import numpy as np
 from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
 
+from services import (
+    bridge,
+    controller,
+    estimator,
+    features,
+    logger,
+    referee,
+    ros2,
+    safety_limits,
+    segmenter,
+    sensor,
+)
 from services.bridge import BridgeConfig
 from services.controller import ControllerNodeConfig
 from services.estimator import EstimatorConfig
@@ -143,8 +155,6 @@ class GraphConfig(Strict):
 
     @model_validator(mode="after")
     def _safety_limits(self) -> GraphConfig:
-        from services import safety_limits
-
         safety_limits.check(self)  # a ValidationError naming each key past its limit
         return self
 
@@ -236,8 +246,6 @@ class GraphConfig(Strict):
 
 
 def node_class(name: str) -> type[Node]:
-    from services import bridge, controller, estimator, features, logger, referee, ros2, segmenter, sensor
-
     classes: dict[str, type[Node]] = {
         "bridge": bridge.BridgeNode,
         "sensor": sensor.SensorNode,
@@ -254,7 +262,7 @@ def node_class(name: str) -> type[Node]:
 
 def _prepare(data: dict[str, Any], base: Path) -> None:
     """Paths in the graph file are relative to the file."""
-    from services.access import resolve_bus_paths
+    from services.access import resolve_bus_paths  # that module imports this one
 
     resolve_bus_paths(data, base)
     sim = data.get("simulation")
@@ -286,8 +294,6 @@ NodeFactory = Callable[[GraphConfig, TactileModel], Node]
 
 def build_node(name: str, graph: GraphConfig, model: TactileModel | None = None) -> Node:
     """The node of one service of the graph (``model`` is shared in one process)."""
-    from services import bridge, controller, estimator, features, logger, referee, ros2, segmenter, sensor
-
     model = model or TactileModel()
     if name == "bridge":
         return bridge.build(graph)

@@ -32,6 +32,9 @@ from foxglove.websocket import (
     ServiceSchema,
 )
 
+from services.tools.operator import operator_request
+from shared.access import OPERATOR_USER
+from shared.bus import open_session
 from shared.pipeline.config import BusConfig
 
 ENCODING = "json"
@@ -71,10 +74,6 @@ class SessionOperator:
         self._context: Any = None
 
     def __call__(self, name: str) -> Any:
-        from services.tools.operator import operator_request
-        from shared.access import OPERATOR_USER
-        from shared.bus import open_session
-
         with self._lock:  # one call at a time: the controller answers them in turn anyway
             if self._session is None:
                 self._context = open_session(self.bus, "tool", user=OPERATOR_USER)  # as vbt resume

@@ -657,7 +657,7 @@ def adaptive_lz4(data: bytes | bytearray) -> bytes:
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node
+    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
 
     keep_large_buffers()
     node = build(graph)

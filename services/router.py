@@ -20,29 +20,23 @@ import threading
 import time
 from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from pydantic import ValidationError
 
 from services.access import router_acl
+from services.graph import load_graph
+from services.run_end import router_end
+from services.service import exit_with_parent
 from shared.bus import SIGNAL_POLL_S, BusError, describe_session, exit_watchdog, log, open_session
 from shared.pipeline.config import BusConfig
 from shared.pipeline.heartbeat import Heartbeat
-
-if TYPE_CHECKING:
-    from services.graph import GraphConfig
 
 
 def load_bus(path: Path) -> BusConfig:
     """The bus of a graph file (TOML, or the JSON `vbt up` writes); ValueError naming the file,
     the line and the field."""
     return load_graph(path).bus
-
-
-def load_graph(path: Path) -> GraphConfig:
-    from services.graph import load_graph as load
-
-    return load(path)
 
 
 def with_listen(bus: BusConfig, listen: list[str] | None) -> BusConfig:
@@ -77,8 +71,6 @@ def main(
             log(f"{describe_session(bus, 'router')}, {rules}")
             close = None
             if end_robot is not None:
-                from services.run_end import router_end  # the graph's modules: not for `vbt --help`
-
                 close = router_end(session, end_robot, stop)
             # In slices: a signal the kernel hands to one of Zenoh's threads sets Python's flag
             # but wakes no untimed wait, and the handler runs only when this thread wakes.
@@ -96,8 +88,6 @@ def main(
 
 def cmd_router(args: argparse.Namespace) -> int:
     if args.parent_pid is not None:
-        from services.service import exit_with_parent
-
         exit_with_parent(args.parent_pid)
     end_robot = None
     try:

@@ -304,6 +304,6 @@ def build_segmenter(config: SegmenterConfig, model: TactileModel) -> SegmenterNo
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node
+    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
 
     run_node(build_segmenter(graph.segmenter, TactileModel()), graph.robot, graph.bus, graph.nodes)

@@ -40,6 +40,7 @@ from services.access import register_live_run, unregister_live_run, with_run_cre
 from services.graph import DEFAULT_GRAPH, SERVICES, GraphConfig, load_graph
 from services.safety_limits import waived as unsafe_waived
 from services.sensor import command_line_source
+from services.tools.report import write_run_report
 from shared.access import SUPERVISOR_USER
 from shared.bus import (
     BusError,
@@ -472,8 +473,6 @@ class Supervisor:
             _log("no logger in this run: no recording, no report")
             return
         try:
-            from services.tools.report import write_run_report
-
             write_run_report(files, self.out / "report", log=_log)
         except KeyboardInterrupt:  # a second Ctrl-C: the signal handlers are the default ones again
             _log("the report was interrupted")

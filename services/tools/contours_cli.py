@@ -12,8 +12,11 @@ import math
 import sys
 from pathlib import Path
 
+from shared.sim.scenarios import read_contour_csv
+
 
 def cmd_generate(args: argparse.Namespace) -> int:
+    # The generator and the checks (some 40 ms of imports) only for these commands: not for `vbt --help`.
     from shared.sim.contour_gen import KINDS, ContourSpec, generate, parse_range, write_csv
 
     try:
@@ -51,8 +54,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from shared.sim.contour_bound import ContourBounds, check_contour
-    from shared.sim.scenarios import read_contour_csv
+    from shared.sim.contour_bound import ContourBounds, check_contour  # not for `vbt --help`
 
     bounds = ContourBounds.for_sensor(ridge_width_m=args.ridge_width_mm * 1e-3)
     worst = 0

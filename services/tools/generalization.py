@@ -22,6 +22,7 @@ import numpy as np
 
 from services.graph import load_graph
 from services.tools.cluster import trial_executor
+from services.tools.run import LEVELS, run_trial, trial_graph
 from shared.sim.contour_bound import check_contour
 from shared.sim.contour_gen import ContourSpec, GeneratedContour, generate, write_csv
 
@@ -64,8 +65,6 @@ def _describe(contour: GeneratedContour, path: Path, reasons: tuple[str, ...]) -
 
 def run_one(job: Job) -> dict[str, Any]:
     """One trial of ``job`` in this process: its metrics (what `vbt run`'s summary says of a trial)."""
-    from services.tools.run import LEVELS, run_trial, trial_graph
-
     graph = trial_graph(load_graph(LEVELS[job.level]), job.csv, job.controller, 1, TRIAL_SEED, job.vmax)
     result = run_trial(graph)
     metrics = result.metrics.to_json()

@@ -60,6 +60,7 @@ import numpy as np
 from tqdm import tqdm
 
 import shared.perception
+from services.tools import train_segmenter
 from services.tools.dataset_io import DatasetReader, sample_id, write_index, write_sample
 from shared.perception.dataset import DOMAINS, SPLITS, make_sample
 from shared.perception.depth_from_rgb import ColourGradientModel, fit_colour_to_gradient
@@ -641,8 +642,6 @@ def _positive_int(text: str) -> int:
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Register the perception subcommands on the `vbt` parser."""
-    from services.tools import train_segmenter
-
     train = sub.add_parser(
         "train-segmenter", help="train NNaLF's UNet++ segmenter (CPU, or CUDA when there is one)"
     )

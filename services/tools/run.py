@@ -30,7 +30,9 @@ from tqdm import tqdm
 
 from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, GraphConfig, build_nodes, load_graph
 from services.referee import RefereeNode
+from services.safety_limits import waived as unsafe_waived
 from services.tools.cluster import ClusterError, add_cluster_argument, trial_executor
+from services.tools.report import write_run_report
 from shared.controllers import CONTROLLERS
 from shared.pipeline.sim_executor import SimExecutor
 from shared.sim.scenarios import list_scenarios, load_scenario
@@ -370,9 +372,7 @@ def _mean_or_none(values: list[float | None]) -> float | None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from services.safety_limits import waived as unsafe_waived
-    from services.tools.figures import write_trial_figures
-    from services.tools.report import write_run_report
+    from services.tools.figures import write_trial_figures  # matplotlib: not for `vbt --help`
 
     if args.config is not None and args.level is not None:
         print("vbt run: give --level or --config, not both (a graph file says its level)", file=sys.stderr)

@@ -61,7 +61,7 @@ from shared.perception.lines import ContourLine, score_frame, table_one
 if TYPE_CHECKING:
     import torch
 
-    from shared.perception.nnalf import NnalfConfig, UNetPlusPlus
+    from shared.perception.nnalf import NnalfConfig, UNetPlusPlus  # torch: not for `vbt --help`
 
 STATE_FILE = "last.pt"
 BEST_FILE = "nnalf.pt"
@@ -134,7 +134,7 @@ def load_split(
     """Read a `vbt dataset make` folder (images, masks, lines) at the network's input size; the
     masks are the target's contact footprint or (``target="crest"``) the :func:`crest_band` of its
     crest."""
-    from shared.perception.nnalf import resize_mask, resize_rgb
+    from shared.perception.nnalf import resize_mask, resize_rgb  # torch: not for `vbt --help`
 
     if target not in TARGETS:
         raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
@@ -330,7 +330,7 @@ def evaluate(
     min_area_px: float = 150.0,
 ) -> dict[str, Any]:
     """Validation numbers of the model on a split: IoU, and Table I's numbers overall and multi-contact."""
-    from shared.perception.nnalf import line_from_probability
+    from shared.perception.nnalf import line_from_probability  # torch: not for `vbt --help`
 
     prob = predict(model, data, device)
     lines = [line_from_probability(p, data.image_size, threshold, min_area_px) for p in prob]
@@ -409,7 +409,7 @@ def _device(name: str | None) -> torch.device:
 
 def _config_from_args(args: argparse.Namespace) -> NnalfConfig:
     """The architecture the options ask for; options left out (None) take NnalfConfig's defaults."""
-    from shared.perception.nnalf import NnalfConfig
+    from shared.perception.nnalf import NnalfConfig  # torch: not for `vbt --help`
 
     d = NnalfConfig()
     size = d.input_size if args.input_size is None else args.input_size
@@ -442,6 +442,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     """Train (or resume) as the arguments say; returns the final history entry and best score."""
     import torch
 
+    # torch: not for `vbt --help`.
     from shared.perception.nnalf import NnalfConfig, UNetPlusPlus, parameter_count, save_segmenter
 
     device = _device(args.device)

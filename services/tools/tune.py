@@ -21,7 +21,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from services.graph import load_graph
 from services.tools.cluster import ClusterError, add_cluster_argument, trial_executor
+from services.tools.run import LEVELS, run_trial, trial_graph
 from shared.controllers import CONTROLLERS
 from shared.controllers import gains as gains_files
 from shared.controllers.gains import load_tuned_overrides  # the one reader of gains files
@@ -62,8 +64,6 @@ def _candidate_cost(args: tuple[str, dict, TuningTrials]) -> tuple[float, list[d
     candidate's gains as the controller's overrides.
     """
     # Imported here: `vbt --help` and the other commands need not load the pipeline.
-    from services.graph import load_graph
-    from services.tools.run import LEVELS, run_trial, trial_graph
 
     controller, overrides, trials = args
     base = load_graph(LEVELS["feature"])

@@ -710,7 +710,7 @@ def make_nnalf_extractor(
     if chosen == "onnxruntime":
         if precision not in ("fp32", "int8"):
             raise ValueError(f"precision {precision!r} is torch's: ONNX Runtime runs 'fp32' or 'int8'")
-        from shared.perception.nnalf_onnx import OnnxSegmenter
+        from shared.perception.nnalf_onnx import OnnxSegmenter  # that module imports this one
 
         segmenter = OnnxSegmenter(path, precision, threads)  # type: ignore[arg-type]
     else:

@@ -28,7 +28,16 @@ from typing import Any, Literal
 
 import numpy as np
 
-from shared.perception.nnalf import NnalfConfig, UNetPlusPlus, load_checkpoint, load_segmenter, resize_rgb
+from shared.perception.dataset import make_sample
+from shared.perception.nnalf import (
+    DEFAULT_WEIGHTS,
+    NnalfConfig,
+    UNetPlusPlus,
+    load_checkpoint,
+    load_segmenter,
+    resize_rgb,
+)
+from shared.tactile_model import TactileModel
 
 OnnxPrecision = Literal["fp32", "int8"]
 EXPORT_VERSION = 1  # bump when the export (opset, names, graph) changes: cached files are then redone
@@ -123,9 +132,6 @@ def export_onnx(model: UNetPlusPlus, target: str | Path, digest: str) -> Path:
 
 def _calibration_inputs(config: NnalfConfig, n: int) -> list[np.ndarray]:
     """Rendered frames (the training distribution, wide domain) at the network's input, NCHW float32."""
-    from shared.perception.dataset import make_sample
-    from shared.tactile_model import TactileModel
-
     model = TactileModel()
     out = []
     for i in range(n):
@@ -282,6 +288,5 @@ if __name__ == "__main__":
     parser.add_argument("--weights", default=None, help="the checkpoint (default: the shipped one)")
     parser.add_argument("--precision", choices=("fp32", "int8"), default="int8")
     args = parser.parse_args()
-    from shared.perception.nnalf import DEFAULT_WEIGHTS
 
     print(write_beside(args.weights or DEFAULT_WEIGHTS, args.precision))
