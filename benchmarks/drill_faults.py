@@ -40,6 +40,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from up_harness import UpRun, pipeline_graph
 
+from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, load_graph
+from services.resume import request_resume
+from services.safety_limits import task_bounds
+from services.tools.provenance import machine_info
+from shared.bus import AliveWatcher, open_session, request, subscribe_robot
+from shared.messages import AppliedTwist, TwistCommand, decode
+
 LONG_REPEATS, SHORT_REPEATS = 20, 1
 RESUME_BOUND_S = 2.0  # the issue's: motion again within 2 s of ready
 HOLD_S = 3.0  # on_request: how long the drill watches for motion before it asks for a resume
@@ -68,8 +75,6 @@ class Watch:
     errors: int = 0
 
     def on_sample(self, sample: Any) -> None:
-        from shared.messages import AppliedTwist, TwistCommand, decode
-
         try:
             stream = sample.key.rsplit("/", 1)[-1]
             if stream == "twist":
@@ -155,11 +160,6 @@ def run(
     port: int | None = None,
 ) -> dict[str, Any]:
     """The drill (see the module docstring): its figures and ``passed``."""
-    from services.graph import load_graph
-    from services.safety_limits import task_bounds
-    from services.tools.provenance import machine_info
-    from shared.bus import AliveWatcher, open_session, request, subscribe_robot
-
     n = repeats or (LONG_REPEATS if long else SHORT_REPEATS)
     faults: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="drill-faults-") as tmp:
@@ -244,8 +244,6 @@ def run(
 
 def _resume(session: Any, robot: str, request: Any, timeout_s: float) -> dict[str, Any]:
     """What `vbt resume` does: the bridge's latch, then the controller (services/resume.py)."""
-    from services.resume import request_resume
-
     return request_resume(lambda service, name: request(session, robot, service, name, timeout_s))
 
 
@@ -264,8 +262,6 @@ def _first_motion(watch: Watch, session: Any, robot: str, resume: str, request: 
 
 
 def _safety(level: str) -> dict[str, Any]:
-    from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, load_graph
-
     graph = load_graph(DEFAULT_GRAPH if level == "image" else FEATURE_GRAPH)
     return graph.controller.safety.model_dump(mode="json")
 

@@ -53,6 +53,7 @@ from shared.messages import (
     SafetyStatus,
     TrialReport,
     TwistCommand,
+    decode,
     encode,
 )
 from shared.pipeline.zenoh_executor import run_node
@@ -153,8 +154,6 @@ class _Witness:
             book = self.forged if MARK.encode() in payload[:256] or MARK.encode() in payload else self.genuine
             book[key] = book.get(key, 0) + 1
             if key.endswith("/bridge/joint_state") and book is self.genuine:
-                from shared.messages import decode
-
                 self.joint_q.append(np.array(decode(JointState, payload).q))
 
 

@@ -34,6 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from up_harness import UpRun, pipeline_graph, rss_bytes
 
+from services.tools.provenance import machine_info
+from services.tools.report import load_runs, run_entry
+
 LONG_S, SHORT_S = 1800.0, 90.0
 RSS_GROWTH_LIMIT = 0.05
 WARM_UP_SHARE, WARM_UP_MIN_S = 0.2, 20.0
@@ -99,8 +102,6 @@ def analyse(samples: list[dict[str, Any]], duration_s: float) -> dict[str, Any]:
 
 def recording_check(folder: Path) -> dict[str, Any]:
     """Whether the run's recording is complete: clean files, no sequence gaps (but the frames')."""
-    from services.tools.report import load_runs, run_entry
-
     files = sorted(folder.glob("*.mcap"))
     if not files:
         return {"files": 0, "complete": False, "why": "no recording"}
@@ -132,8 +133,6 @@ def run(
     port: int | None = None,
 ) -> dict[str, Any]:
     """The soak (see the module docstring): its figures and ``passed``."""
-    from services.tools.provenance import machine_info
-
     duration = duration_s or (LONG_S if long else SHORT_S)
     period = sample_s or (10.0 if long else 2.0)
     with tempfile.TemporaryDirectory(prefix="drill-soak-") as tmp:

@@ -25,6 +25,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from services.tools.provenance import machine_info, write_section
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
@@ -54,8 +56,6 @@ def discover(directory: Path = HERE) -> dict[str, Drill]:
 
 def machine() -> dict[str, Any]:
     """The machine's description for a JSON line."""
-    from services.tools.provenance import machine_info
-
     return machine_info()
 
 
@@ -78,8 +78,6 @@ def run_one(name: str, run: Drill, long: bool) -> dict[str, Any]:
 def write_doc(lines: list[dict[str, Any]], command: str, doc: Path = DOC) -> None:
     """Each drill's figures into ``doc``, in a section of its own (``drill-<name>``) under the
     provenance header: a drill run alone replaces its own figures and no other drill's."""
-    from services.tools.provenance import write_section
-
     for line in lines:
         shown = {k: v for k, v in line.items() if k != "machine"}
         body = f"```json\n{json.dumps(shown, sort_keys=True, indent=1)}\n```"

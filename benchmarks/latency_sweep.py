@@ -36,6 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from services.graph import FEATURE_GRAPH, GraphConfig, load_graph  # noqa: E402
+from services.tools.run import run_trials  # noqa: E402
 from shared.sim.scenarios import SCENARIO_DIR  # noqa: E402
 from shared.sim.tuning import PAPER_RMSE  # noqa: E402
 
@@ -101,8 +102,6 @@ def delayed_scenario(name: str, latency_s: tuple[float, float], folder: Path) ->
 
 def run_one(scenario_file: str, vmax: float, mode: str, trials: int) -> dict:
     """The trials of one scenario file with the governor as shipped or off (a worker process)."""
-    from services.tools.run import run_trials
-
     data = load_graph(FEATURE_GRAPH).model_dump(mode="json")
     if mode == "off":
         data["controller"]["latency_governor"]["enabled"] = False

@@ -20,6 +20,11 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, GraphConfig, load_graph
+from services.tools.status import collect_status
+from shared.access import users
+from shared.credentials import write_credentials
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -41,8 +46,6 @@ def pipeline_graph(
     """``out/graph.json``: the shipped graph of ``level`` ("image": config/sim.toml, "feature":
     config/sim-features.toml with a logger) on ``scenario``, less the services ``without``, on its
     own port and robot, recording into ``out/run``; ``changes``: section -> keys to set."""
-    from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, GraphConfig, load_graph
-
     graph = load_graph(DEFAULT_GRAPH if level == "image" else FEATURE_GRAPH)
     nodes = [n for n in {*graph.nodes, "logger"} if n not in without]
     graph = graph.with_changes(scenario=scenario, out_dir=str(out / "run"), nodes=nodes)
@@ -52,9 +55,6 @@ def pipeline_graph(
     data["bus"]["router_listen"] = [endpoint]
     data["robot"] = f"drill-{uuid.uuid4().hex[:10]}"
     if data["bus"].get("access_control"):  # one credentials file for vbt up and the drill's own sessions
-        from shared.access import users
-        from shared.credentials import write_credentials
-
         path = write_credentials(out / "credentials", users(data["nodes"]), overwrite=True)
         data["bus"]["credentials"] = str(path.resolve())
     for section, values in (changes or {}).items():
@@ -70,8 +70,6 @@ class UpRun:
     """`vbt up --config GRAPH --out OUT/run` as a child, its output in ``OUT/up.log``."""
 
     def __init__(self, graph_path: Path, *args: str, nice: int = 0) -> None:
-        from services.graph import GraphConfig, load_graph
-
         self.graph_path = graph_path
         self.out = graph_path.parent
         graph = load_graph(graph_path)
@@ -123,8 +121,6 @@ class UpRun:
         return pids
 
     def status(self, timeout_s: float = 1.0) -> dict[str, Any]:
-        from services.tools.status import collect_status
-
         return collect_status(self.tool_graph, timeout_s)
 
     def stop(self, timeout_s: float = 120.0) -> int | None:
