@@ -472,10 +472,12 @@ def test_under_access_control_only_the_operator_sees_the_topics_and_calls_the_se
             # Anyone but the operator: its subscription and its call go nowhere.
             assert seen[STATUS_USER].on(joint_states) == []
             assert list(status.get(stop_key, timeout=1.0)) == []
-            assert not bridge.latch.latched and ros2_node.link.counts.requests["stop"] == 0
+            # (The bridge may have latched already, for a late twist on a loaded machine: what
+            # tells the calls apart is whether the ros2 service took one.)
+            assert ros2_node.link.counts.requests["stop"] == 0
             ok, response = call_trigger(operator, stop_key, 1)
             assert ok and response.success, response
-            assert bridge.latch.latched
+            assert ros2_node.link.counts.requests["stop"] == 1 and bridge.latch.latched
 
 
 def test_a_one_process_trial_refuses_the_ros2_service(robot: str) -> None:
