@@ -23,8 +23,8 @@ from services.graph import FEATURE_GRAPH, GraphConfig, build_node, load_graph
 from shared.bus import RawSample, data_key, subscribe_robot
 from shared.messages import AppliedReason, AppliedTwist, Header, SafetyStatus, TwistCommand, decode, encode
 from shared.pipeline.config import BusConfig
+from shared.pipeline.core import SteadyClock
 from shared.pipeline.node import NS, Emit, Emits, Node, Output, StreamKind
-from shared.pipeline.zenoh_executor import SteadyClock
 from shared.safety import SafetyMode
 from tests.helpers import running, wait_until
 

@@ -1,13 +1,16 @@
 """The Zenoh executor: one node on the wall clock, as one service of a graph spread over processes.
 
-:func:`run_node` gives a node the semantics of :class:`~shared.pipeline.sim_executor.SimExecutor`
-with real time (:class:`SteadyClock`) and real transport:
+:func:`run_node` runs a node in the core both executors share
+(:class:`~shared.pipeline.core.NodeRunner`: the one handler-error policy, the input checks,
+publishing, the timer grid, the health counters), with real time (:class:`SteadyClock`) and
+Zenoh as its transport:
 
 1. it opens a session (:func:`shared.bus.open_session`; a client waits for its router), declares
    a publisher per output, a bounded subscriber per input (``Input.queue`` messages, or only the
-   newest), the health queryable and one queryable per request; from then on the service's
-   :func:`shared.bus.log` lines also go on ``vbt/<robot>/<service>/log`` (``LogLine``,
-   dropped rather than queued; a recorder's stay on stderr, or it would record its own);
+   newest), the health queryable and one queryable per request
+   (:mod:`shared.pipeline.zenoh_queries`); from then on the service's :func:`shared.bus.log`
+   lines also go on ``vbt/<robot>/<service>/log`` (``LogLine``, dropped rather than queued; a
+   recorder's stay on stderr, or it would record its own);
 2. calls ``node.start(now)``, then declares the liveliness token ``vbt/<robot>/alive/<service>``:
    alive means ready, so a node that loads a network for seconds is not alive until it has;
 3. watches the robot's liveliness tokens and calls ``on_graph_ready(now)`` once every service of
@@ -17,10 +20,12 @@ with real time (:class:`SteadyClock`) and real transport:
    All of the node's handlers run in this thread, one at a time; Zenoh's threads only queue raw
    bytes and queries. Each turn handles due emits, queries, graph readiness, at most one input per
    port (so a busy port cannot starve the others or the timer) and the timer;
-5. a handler that raises is counted, its text goes to the health answer and its traceback to
-   stderr (once per distinct place), and the loop goes on; an invalid input (bad bytes, the wrong
-   type, an out-of-range value) is counted as rejected for its port, with the reason, and never
-   reaches the node; an emit on an unknown stream or of the wrong type is an error in health;
+5. a handler that raises follows the core's policy (counted, kept for health, on the control path
+   a latched stop; its traceback goes to stderr once per distinct place), and the loop goes on;
+   an input the core refuses (bad bytes, over the port's size cap, the wrong type, an
+   out-of-range value, an untrusted sender) is counted as rejected for its port, by reason
+   (``executor.rejected.<port>.<reason>``), and never reaches the node; an emit on an unknown
+   stream or of the wrong type is an error in health;
 6. on exit (``stop``, a signal, an exception) it undeclares everything, closes the session (an
    open session with callback subscribers hangs the process at exit) and calls ``node.close()``.
 
@@ -28,11 +33,8 @@ Timer: ticks lie on a fixed grid, ``k / rate_hz`` from the start of the loop (af
 a slow start is no overrun). A tick more than a period late fires once and the timer skips to the
 next grid point; the skipped ticks are counted as overruns (``executor.timer_overruns``).
 
-Signals (``install_signal_handlers``, main thread only): SIGINT and SIGTERM raise SystemExit in
-the loop (or in whatever the node is doing: a signal must end the process within a second even
-during a long ``start``); the declarations, the session and the node are closed, and
-``run_node`` returns normally, so the process exits 0: a stop on request is no failure. A signal
-that arrives while closing is ignored (closing takes milliseconds).
+Signals: :mod:`shared.pipeline.stop_signals` (``install_signal_handlers``, main thread only): a
+stop on request, after which ``run_node`` returns normally and the process exits 0.
 
 Time: handlers are given :class:`SteadyClock` time, the wall clock read once at the start and
 advanced by the monotonic clock, so that every watchdog (deadman, estimate and measurement ages,
@@ -42,42 +44,26 @@ of date or ahead (a stop, never a motion).
 
 Senders: every message published carries its session's Zenoh id and the service's epoch (the
 start's time) in ``Header.sender`` / ``Header.epoch``, and the service declares the session token
-``vbt/<robot>/alive/<service>/<zid>/<epoch>`` beside its liveliness token. An input is taken
+``vbt/<robot>/alive/<service>/<zid>/<epoch>`` beside its liveliness token. The core takes an input
 only from the live session of the service its source names (one session; two are refused as
-ambiguous), with a stamp at most ``FUTURE_TOLERANCE_NS`` ahead of this clock, a sequence number
-above the last one taken from that session on that port (no replay), and a payload
-within the port's size cap (dropped before it is even copied): anything else is counted as
-rejected, by reason (``executor.rejected.<port>.<reason>``), and never reaches the node. A node
-that ``watches`` services is told their sessions (``on_sessions``).
+ambiguous), as those tokens say. A node that ``watches`` services is told their sessions
+(``on_sessions``).
 
-Faults: a handler that raises follows :func:`~shared.pipeline.node.handle_fault`, the policy of
-both executors: counted, kept for health, and on the control path a latched stop.
-
-Health (``vbt/<robot>/<service>/health``): answered in the loop's thread between handlers, so the
-numbers are consistent; before the loop runs (during ``start``) Zenoh's thread answers
-``starting`` without touching the node. The state is the node's ``health_state()``, but READY
-reads DEGRADED while a handler raised or emitted wrongly in the last 10 s.
+Health (``vbt/<robot>/<service>/health``): the core's answer (READY reads DEGRADED for 10 s
+after a fault) with this transport's numbers: dropped and queued per port, the recorder's queue.
 """
 
 from __future__ import annotations
 
-import heapq
 import io
-import math
-import os
-import signal
 import threading
 import time
 import traceback
-from collections import Counter, deque
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
-from types import FrameType
-from typing import Any
 
 import msgpack
 import zenoh
-from pydantic import ValidationError
 
 from shared.bus import (
     LOG_STREAM,
@@ -96,33 +82,25 @@ from shared.bus import (
     check_stream_name,
     data_key,
     describe_session,
-    exit_watchdog,
     health_key,
     install_log_sink,
     log,
     open_session,
-    pack_answer,
     parse_data_key,
     request_key,
     robot_pattern,
     session_key,
     source_key,
 )
-from shared.messages import (
-    Header,
-    Health,
-    LogLevel,
-    Message,
-    MessageError,
-    ServiceState,
-    TactileFrame,
-    encode,
-)
+from shared.messages import Health, LogLevel, Message, MessageError, ServiceState, TactileFrame
 from shared.pipeline.config import BusConfig, check_robot_name
+from shared.pipeline.core import Details, NodeRunner, Problem, SteadyClock
 from shared.pipeline.heartbeat import Heartbeat
-from shared.pipeline.node import NS, Emit, Node, handle_fault
+from shared.pipeline.node import NS, Node
 from shared.pipeline.priority import current_priority
-from shared.pipeline.trust import SequenceCheck, input_problem
+from shared.pipeline.stop_signals import SignalStop, StopSignals
+from shared.pipeline.zenoh_queries import QueryDesk
+from shared.pipeline.zenoh_transport import ZenohTransport
 
 RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldest go
 # A recorder's loop wakes for a batch of samples, not for each (a wake-up per sample was a third of
@@ -130,27 +108,6 @@ RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldes
 RECORDING_BATCH = 64
 RECORDING_LATENCY_NS = 100_000_000
 HEADER_READ_BYTES = 256  # a recorder reads a message's header from this many bytes at a time
-MAX_ERRORS = 8  # the executor's own latest errors kept for the health answer
-MAX_PENDING_QUERIES = 64  # queries waiting for the loop; beyond, answered "busy" at once
-DEGRADED_WINDOW_S = 10.0  # a handler fault this recent turns READY into DEGRADED
-
-
-class SteadyClock:
-    """Wall-clock time [ns] that never jumps: the wall clock read once, advanced by the monotonic
-    clock (see the module docstring). ``wall_ns`` and ``mono_ns`` are injectable for tests."""
-
-    def __init__(
-        self, wall_ns: Callable[[], int] = time.time_ns, mono_ns: Callable[[], int] = time.monotonic_ns
-    ) -> None:
-        self._mono_ns = mono_ns
-        self._offset = wall_ns() - mono_ns()
-
-    def now_ns(self) -> int:
-        return self._offset + self._mono_ns()
-
-
-class _SignalStop(SystemExit):
-    """SIGINT or SIGTERM, raised in the main thread to end the node (and caught by run_node)."""
 
 
 @dataclass
@@ -158,18 +115,6 @@ class _Port:
     name: str
     source: str
     subscriber: Subscriber[Message]
-
-    @property
-    def sender_service(self) -> str:
-        return self.source.split("/", 1)[0]
-
-
-@dataclass(frozen=True)
-class _Query:
-    kind: str  # "health" or "request"
-    name: str  # the request's name ("" for health)
-    key: str  # the queryable's key: replies go there (the query's own may be a wildcard)
-    query: zenoh.Query
 
 
 def run_node(
@@ -225,13 +170,11 @@ class _Executor:
         self.clock = SteadyClock()
         self.epoch = self.clock.now_ns()  # this start's epoch (Header.epoch of what it publishes)
         self.zid = ""  # the session's Zenoh id, once open
-        # state shared with Zenoh's threads (under cond)
-        self._queries: deque[_Query] = deque()
-        self._looping = False
-        self._closing = False
-        self._signalled = False
-        # the loop's own state
-        self._publishers: dict[str, Publisher[Message]] = {}
+        self._log = OnceLog()
+        self._transport = ZenohTransport(self.clock)
+        self.runner = NodeRunner(node, self.clock, self._transport, self._live, report=self._report)
+        self._desk = QueryDesk(self.cond, self.runner, self._health)
+        self._signals = StopSignals(self.cond, lambda: self._desk.closing, lambda: self._desk.looping)
         self._ports: list[_Port] = []
         self._recording: RawSubscriber | None = None  # every data key, for a recorder (a logger)
         self._log_publisher: LogPublisher | None = None
@@ -242,30 +185,15 @@ class _Executor:
         self._sessions: SessionWatcher | None = None
         self._session_token: zenoh.LivelinessToken | None = None
         self._sessions_seen = -1  # the session watcher's change count last told to the node
-        self._rejections: Counter[str] = Counter()  # "port.reason"
-        self._sequences = SequenceCheck()
-        self._delayed: list[tuple[int, int, Publisher[Message], Message]] = []  # (due, order, ...)
-        self._order = 0
-        self._graph_ready_done = False
-        self._errors: deque[str] = deque(maxlen=MAX_ERRORS)
-        self._log = OnceLog()
-        self._counts = {"handler_errors": 0, "emit_errors": 0, "publish_errors": 0, "timer_overruns": 0}
-        self._last_fault_mono: float | None = None
-        self._health_seq = 0
-        self._health_key = health_key(robot, self.service)
         self._heartbeat = Heartbeat.from_env(self.service)  # for a container's healthcheck
 
     # --- lifecycle ------------------------------------------------------------------------------
 
     def run(self, install_signal_handlers: bool, on_ready: Callable[[], None] | None) -> None:
-        previous: dict[int, Any] = {}
         try:
             try:
                 if install_signal_handlers:
-                    if threading.current_thread() is not threading.main_thread():
-                        raise ValueError("install_signal_handlers needs the main thread (Python's rule)")
-                    for sig in (signal.SIGINT, signal.SIGTERM):
-                        previous[sig] = signal.signal(sig, self._on_signal)
+                    self._signals.install()
                 if self.stop is not None:
                     threading.Thread(
                         target=self._watch_stop, name=f"{self.service}-stop", daemon=True
@@ -278,39 +206,22 @@ class _Executor:
                     try:
                         self._serve(s, on_ready)
                     finally:
-                        self._closing = True
+                        self._desk.closing = True
                         self._undeclare()
                         self._record_rest()
             finally:
-                self._closing = True
+                self._desk.closing = True
                 try:
                     self.node.close()
                 except Exception as error:
                     trace = "".join(traceback.format_exception(error)).rstrip()
                     log(f"close() raised: {trace}", LogLevel.ERROR)
-        except (_SignalStop, OpenCancelledError):
+        except (SignalStop, OpenCancelledError):
             pass  # a stop on request (the process exits 0), or before the bus was even joined
         finally:
             self._heartbeat.write("stopped", time.monotonic())
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+            self._signals.restore()
         log("stopped")
-
-    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
-        if self._closing:
-            return  # closing takes milliseconds: let it finish
-        log(f"{signal.Signals(signum).name}: stopping")
-        exit_watchdog()  # a stop on a signal must end the process, however the closing goes
-        # The flag too: should the exception be swallowed (a callback Zenoh runs inline in this
-        # thread catches everything), the loop still sees the stop when it wakes.
-        self._signalled = True
-        with self.cond:  # reentrant: this thread may hold it already
-            self.cond.notify_all()
-        if self._looping:
-            # The loop sees the flag between handlers (each takes milliseconds); raising here
-            # could surface inside a C extension's call as a SystemError instead.
-            return
-        raise _SignalStop(0)
 
     def _watch_stop(self) -> None:
         assert self.stop is not None
@@ -319,7 +230,20 @@ class _Executor:
             self.cond.notify_all()
 
     def _stop_requested(self) -> bool:
-        return self._signalled or (self.stop is not None and self.stop.is_set())
+        return self._signals.signalled or (self.stop is not None and self.stop.is_set())
+
+    def _live(self, service: str) -> dict[str, int]:
+        """The live sessions of ``service``, as their tokens say (none before they are watched)."""
+        return {} if self._sessions is None else self._sessions.sessions(service)
+
+    def _report(self, problem: Problem) -> None:
+        """A problem the runner counted, on stderr (and the bus) once per distinct one."""
+        if not self._log.first(problem.once):
+            return
+        text = problem.text
+        if problem.error is not None:
+            text += "\n" + "".join(traceback.format_exception(problem.error)).rstrip()
+        log(text, problem.level)
 
     def _serve(self, session: zenoh.Session, on_ready: Callable[[], None] | None) -> None:
         node = self.node
@@ -336,7 +260,7 @@ class _Executor:
                 session, data_key(self.robot, self.service, stream), spec.message, spec.kind
             )
             publisher.sender, publisher.epoch = self.zid, self.epoch
-            self._publishers[stream] = publisher
+            self._transport.publishers[stream] = publisher
         for port, source in node.sources.items():
             spec = node.inputs[port]
             subscriber: Subscriber[Message] = Subscriber(
@@ -357,17 +281,18 @@ class _Executor:
                 notify_at=RECORDING_BATCH,
                 max_bytes=TactileFrame.max_bytes,  # the largest message there is
             )
+        health = health_key(self.robot, self.service)
         self._declared.append(
-            session.declare_queryable(
-                self._health_key, lambda q: self._on_query("health", "", self._health_key, q)
-            )
+            session.declare_queryable(health, lambda q: self._desk.on_query("health", "", health, q))
         )
         for name in node.requests:
             key = request_key(self.robot, self.service, name)
             self._declared.append(
-                session.declare_queryable(key, lambda q, n=name, k=key: self._on_query("request", n, k, q))
+                session.declare_queryable(
+                    key, lambda q, n=name, k=key: self._desk.on_query("request", n, k, q)
+                )
             )
-        self._publish(node.start(self.clock.now_ns()), "start")
+        self.runner.start()
         self._sessions = SessionWatcher(session, self.robot, self.cond)
         # The session token first: whoever sees the service alive can find whom to trust.
         self._session_token = session.liveliness().declare_token(
@@ -386,11 +311,7 @@ class _Executor:
 
     def _undeclare(self) -> None:
         """Everything declared, token first (the others see this service go at once)."""
-        with self.cond:
-            pending = list(self._queries)
-            self._queries.clear()
-        for item in pending:
-            self._finish(item.key, item.query, None)
+        self._desk.refuse_all()
         closers: list[Callable[[], None]] = []
         if self._remove_log_sink is not None:
             closers.append(self._remove_log_sink)  # first: a line logged while closing is stderr's
@@ -406,7 +327,7 @@ class _Executor:
         closers += [port.subscriber.close for port in self._ports]
         if self._recording is not None:
             closers.append(self._recording.close)
-        closers += [publisher.close for publisher in self._publishers.values()]
+        closers += [publisher.close for publisher in self._transport.publishers.values()]
         if self._log_publisher is not None:
             closers.append(self._log_publisher.close)
         for close in closers:
@@ -418,69 +339,57 @@ class _Executor:
     # --- the loop -------------------------------------------------------------------------------
 
     def _loop(self) -> None:
-        rate = self.node.rate_hz
-        anchor = time.monotonic_ns()
-        period_ns = NS / rate if rate else 0.0
-        tick = 0
-        next_tick: int | None = anchor if rate else None
+        runner = self.runner
+        runner.start_timer(self.clock.now_ns())
         with self.cond:
-            self._looping = True
+            self._desk.looping = True
         try:
             while True:
-                work = self._wait_for_work(next_tick)
+                work = self._wait_for_work()
                 if work is None:
                     return
                 queries, inputs, graph_ready = work
                 # The work, outside the lock: Zenoh's threads keep queueing meanwhile.
-                self._publish_due()
+                self._transport.publish_due(runner.publish_failed)
                 for query in queries:
-                    self._answer(query)
+                    self._desk.answer(query)
                 self._tell_sessions()
                 if graph_ready:
-                    self._graph_ready_done = True
                     log(f"graph ready: {sorted(self.graph)} alive")
-                    self._call("on_graph_ready", self.node.on_graph_ready, self.clock.now_ns())
+                    runner.graph_ready()
                 for port, item in inputs:
                     self._deliver(port, item)
                 if self._recording is not None:
                     for sample in self._recording.queue.drain():
                         self._record(sample)
-                if next_tick is not None and time.monotonic_ns() >= next_tick:
-                    late = time.monotonic_ns() - next_tick
-                    tick += 1
-                    if late > period_ns:
-                        skipped = int(late // period_ns)  # grid points passed without a call
-                        self._counts["timer_overruns"] += skipped
-                        tick += skipped
-                    next_tick = anchor + round(tick * period_ns)
-                    self._call("on_timer", self.node.on_timer, self.clock.now_ns())
+                if runner.timer_due(self.clock.now_ns()):
+                    runner.fire_timer()
                 if self._heartbeat.due(time.monotonic()):
-                    self._heartbeat.write(self._state().value, time.monotonic())
+                    self._heartbeat.write(runner.state().value, time.monotonic())
         finally:
             with self.cond:
-                self._closing = True
-                self._looping = False
+                self._desk.closing = True
+                self._desk.looping = False
 
-    def _wait_for_work(
-        self, next_tick: int | None
-    ) -> tuple[list[_Query], list[tuple[_Port, RawSample]], bool] | None:
+    def _wait_for_work(self) -> tuple[list, list[tuple[_Port, RawSample]], bool] | None:
         """Sleep until there is something to do; then take the queries, one input per port and
         whether the graph just became ready. None once ``stop`` is set."""
+        timer = self.runner.timer
         with self.cond:
             while True:
                 if self._stop_requested():
                     return None
-                if self._queries or self._graph_due() or any(p.subscriber.queue for p in self._ports):
+                if self._desk.waiting() or self._graph_due() or any(p.subscriber.queue for p in self._ports):
                     break
                 if self._sessions_due():
                     break
                 if self._recording is not None and len(self._recording.queue) >= RECORDING_BATCH:
                     break
-                deadline = next_tick
-                if self._delayed:
-                    due = self._delayed[0][0]
+                deadline = None if timer is None else timer.next_ns
+                due = self._transport.next_due_ns()
+                if due is not None:
                     deadline = due if deadline is None else min(deadline, due)
-                now = time.monotonic_ns()
+                now = self.clock.now_ns()
                 oldest = None if self._recording is None else self._recording.queue.oldest_received_ns()
                 if oldest is not None:  # the batch's deadline, from the wall clock's age
                     due = now + oldest + RECORDING_LATENCY_NS - time.time_ns()
@@ -492,8 +401,7 @@ class _Executor:
                 # deadline of its own).
                 wait_s = SIGNAL_POLL_S if deadline is None else min((deadline - now) / NS, SIGNAL_POLL_S)
                 self.cond.wait(wait_s)
-            queries = list(self._queries)
-            self._queries.clear()
+            queries = self._desk.take()
             inputs = []
             for port in self._ports:
                 item = port.subscriber.queue.pop()
@@ -520,12 +428,10 @@ class _Executor:
             return
         assert self._sessions is not None
         self._sessions_seen = self._sessions.changes
-        for service in self.node.watches:
-            live = self._sessions.sessions(service)
-            self._call("on_sessions", self.node.on_sessions, service, live, self.clock.now_ns())
+        self.runner.tell_sessions()
 
     def _graph_due(self) -> bool:
-        if self._graph_ready_done or self._watcher is None:
+        if self.runner.graph_ready_done or self._watcher is None:
             return False
         if not self.graph <= self._watcher.alive | {self.service}:
             return False
@@ -551,260 +457,37 @@ class _Executor:
                 stamp, seq = int(header["stamp_ns"]), int(header["seq"])
         except Exception:  # not one of ours: record it with its arrival time
             pass
-        record = self.node.on_record
-        self._call(
-            "on_record",
-            lambda *a: record(*a) or [],
-            f"{service}/{stream}",
-            sample.payload,
-            sample.received_ns,
-            stamp,
-            seq,
-        )
+        self.runner.record(f"{service}/{stream}", sample.payload, sample.received_ns, stamp, seq)
 
     def _deliver(self, port: _Port, item: RawSample) -> None:
         try:
             message = port.subscriber.decode(item.payload, item.oversize)
         except MessageError as error:
-            text = f"input {port.name!r} ({port.source}) rejected: {error}"
-            self._errors.append(text[:300])
-            if self._log.first(("rejected", port.name, str(error)[:40])):
-                log(text, LogLevel.WARNING)
-            self._rejections[f"{port.name}.{'oversize' if item.oversize else 'invalid'}"] += 1
+            self.runner.refuse(port.name, port.source, error, oversize=bool(item.oversize))
             return
-        now_ns = self.clock.now_ns()
-        why = self._untrusted(port, message.header, now_ns) or self._sequences.problem(
-            port.name, message.header
-        )
-        if why is not None:
-            reason, detail = why
-            self._rejections[f"{port.name}.{reason}"] += 1
-            if reason == "no_session" and not self._graph_ready_done:
-                return  # the sender's token is on its way: counted, but no fault of anyone's
-            port.subscriber.rejected += 1
-            text = f"input {port.name!r} ({port.source}) rejected: {detail}"
-            self._errors.append(text[:300])
-            if self._log.first(("untrusted", port.name, reason)):
-                log(text, LogLevel.WARNING)
-            return
-        self._sequences.admit(port.name, message.header)
-        self._call(f"on_input({port.name!r})", self.node.on_input, port.name, message, now_ns)
-
-    def _untrusted(self, port: _Port, header: Header, now_ns: int) -> tuple[str, str] | None:
-        """Why a decoded input is not taken (reason, text), or None: it comes from the one live
-        session of its source's service, in that session's epoch, and is not stamped ahead."""
-        service = port.sender_service
-        live = {} if self._sessions is None else self._sessions.sessions(service)
-        return input_problem(service, live, header, now_ns)
-
-    def _call(self, where: str, handler: Callable[..., Any], *args: Any) -> None:
-        try:
-            emits = handler(*args)
-        except Exception as error:
-            text, emits = handle_fault(self.node, where, error, self.clock.now_ns())
-            self._fault("handler_errors", text, error)
-            if emits:
-                self._publish(emits, "on_fault")
-            return
-        self._publish(emits, where)
-
-    def _fault(self, counter: str, text: str, error: BaseException | None = None) -> None:
-        """A fault of the node's own (it raised, or emitted wrongly): counted, kept, logged once."""
-        self._counts[counter] += 1
-        self._errors.append(text[:300])
-        self._last_fault_mono = time.monotonic()
-        if error is not None:
-            last = traceback.extract_tb(error.__traceback__)[-1:] or [None]
-            place = (last[0].filename, last[0].lineno) if last[0] is not None else None
-            if self._log.first((counter, type(error), place)):
-                log(f"{text}\n{''.join(traceback.format_exception(error)).rstrip()}", LogLevel.ERROR)
-        elif self._log.first((counter, text[:60])):
-            log(text, LogLevel.ERROR)
-
-    # --- publishing -----------------------------------------------------------------------------
-
-    def _publish(self, emits: Any, where: str) -> None:
-        if not isinstance(emits, list | tuple):
-            self._fault("emit_errors", f"{where} returned {type(emits).__name__}, not a list of Emit")
-            return
-        for emit in emits:
-            if not isinstance(emit, Emit):
-                self._fault("emit_errors", f"{where} returned a {type(emit).__name__}, not an Emit")
-                continue
-            publisher = self._publishers.get(emit.stream)
-            if publisher is None:
-                self._fault(
-                    "emit_errors",
-                    f"{where} emitted on {emit.stream!r}, not one of its outputs {sorted(self._publishers)}",
-                )
-                continue
-            if not isinstance(emit.message, publisher.message):
-                self._fault(
-                    "emit_errors",
-                    f"{where} emitted a {type(emit.message).__name__} on {emit.stream!r}, "
-                    f"which carries {publisher.message.__name__}",
-                )
-                continue
-            delay = emit.delay_s
-            if not (isinstance(delay, int | float) and math.isfinite(delay) and delay >= 0):
-                self._fault("emit_errors", f"{where} emitted on {emit.stream!r} with delay_s {delay!r}")
-                continue
-            if delay > 0:
-                self._order += 1
-                due = time.monotonic_ns() + round(delay * NS)
-                heapq.heappush(self._delayed, (due, self._order, publisher, emit.message))
-            else:
-                self._put(publisher, emit.message)
-
-    def _publish_due(self) -> None:
-        now = time.monotonic_ns()
-        while self._delayed and self._delayed[0][0] <= now:
-            _, _, publisher, message = heapq.heappop(self._delayed)
-            self._put(publisher, message)
-
-    def _put(self, publisher: Publisher[Message], message: Message) -> None:
-        try:
-            publisher.put(message)
-        except Exception as error:
-            self._counts["publish_errors"] += 1
-            text = f"publishing on {publisher.key} failed: {type(error).__name__}: {error}"
-            self._errors.append(text[:300])
-            if self._log.first(("publish", publisher.key, type(error))):
-                log(text, LogLevel.ERROR)
-
-    # --- queries --------------------------------------------------------------------------------
-
-    def _on_query(self, kind: str, name: str, key: str, query: zenoh.Query) -> None:
-        # On a Zenoh thread: nothing may escape, and the node is not touched here.
-        try:
-            with self.cond:
-                queue_it = not self._closing and len(self._queries) < MAX_PENDING_QUERIES
-                # Requests wait for the loop; health before the loop is answered here.
-                if queue_it and (self._looping or kind == "request"):
-                    self._queries.append(_Query(kind, name, key, query))
-                    self.cond.notify_all()
-                    return
-                answer_now = kind == "health" and not self._looping and not self._closing
-            if answer_now:
-                self._finish(key, query, encode(self._health(starting=True)))
-            else:
-                self._finish(key, query, None, "stopping" if self._closing else "busy")
-        except BaseException:
-            try:
-                query.drop()
-            except BaseException:
-                pass
-
-    def _finish(self, key: str, query: zenoh.Query, payload: bytes | None, error: str = "stopping") -> None:
-        """Reply (``payload`` on ``key``, or an error) and release the query (the caller's
-        ``get`` waits until every instance is released)."""
-        try:
-            if payload is None:
-                query.reply_err(pack_answer({"error": error}))
-            else:
-                query.reply(key, payload)
-        except Exception as e:
-            self._errors.append(f"answering {key}: {type(e).__name__}: {e}"[:300])
-        finally:
-            try:
-                query.drop()
-            except Exception:
-                pass
-
-    def _answer(self, item: _Query) -> None:
-        if item.kind == "health":
-            try:
-                payload = encode(self._health(starting=False))
-            except Exception as error:  # a bug here must not end the node
-                self._fault("handler_errors", f"health answer failed: {type(error).__name__}: {error}", error)
-                self._finish(item.key, item.query, None, "health answer failed")
-                return
-            self._finish(item.key, item.query, payload)
-            return
-        try:
-            answer = self.node.on_request(item.name, self.clock.now_ns())
-            if not isinstance(answer, dict):
-                raise TypeError(f"on_request returned a {type(answer).__name__}, not a dict")
-            payload = pack_answer(answer)
-        except Exception as error:
-            text = f"on_request({item.name!r}) raised {type(error).__name__}: {error}"
-            self._fault("handler_errors", text, error)
-            payload = pack_answer({"error": f"{type(error).__name__}: {error}"})
-        self._finish(item.key, item.query, payload)
+        self.runner.take(port.name, message)
 
     # --- health ---------------------------------------------------------------------------------
 
     def _health(self, starting: bool) -> Health:
         """The health answer; ``starting``: from a Zenoh thread, before the loop (no node calls)."""
-        details: dict[str, float | int | str | bool | None] = {}
-        errors: list[str] = []
-        rates: dict[str, float] = {}
-        if starting:
-            state = ServiceState.STARTING
-        else:
-            try:
-                state = ServiceState(self.node.health_state())
-            except Exception as error:
-                state = ServiceState.DEGRADED
-                self._fault("handler_errors", f"health_state raised {type(error).__name__}: {error}", error)
-            try:
-                details.update(self.node.health_details())
-            except Exception as error:
-                self._fault("handler_errors", f"health_details raised {type(error).__name__}: {error}", error)
-            errors.extend(self.node.errors)
-            recent = self._last_fault_mono is not None and (
-                time.monotonic() - self._last_fault_mono < DEGRADED_WINDOW_S
-            )
-            if state is ServiceState.READY and recent:
-                state = ServiceState.DEGRADED
-            rates = {stream: round(p.rate.rate_hz(), 3) for stream, p in self._publishers.items()}
-        details.update(self._executor_details())
-        errors.extend(self._errors)
-        self._health_seq += 1
-        fields: dict[str, Any] = {
-            "header": Header(stamp_ns=time.time_ns(), seq=self._health_seq),
-            "service": self.service,
-            "pid": os.getpid(),
-            "state": state,
-            "uptime_s": time.monotonic() - self.started_mono,
-            "received": {p.name: p.subscriber.received for p in self._ports},
-            "rejected": {p.name: p.subscriber.rejected for p in self._ports},
-            "published": {stream: p.published for stream, p in self._publishers.items()},
-            "rates_hz": rates,
-            "errors": errors,
-            "details": details,
-        }
-        try:
-            return Health(**fields)
-        except ValidationError as error:  # the node's details of a type the wire does not carry
-            fields["details"] = self._executor_details()
-            fields["errors"] = [*errors, f"health_details is not a map of numbers and strings: {error}"[:300]]
-            return Health(**fields)
-
-    def _state(self) -> ServiceState:
-        """The node's state, but READY reads DEGRADED while a fault is recent (loop thread only)."""
-        try:
-            state = ServiceState(self.node.health_state())
-        except Exception as error:
-            state = ServiceState.DEGRADED
-            self._fault("handler_errors", f"health_state raised {type(error).__name__}: {error}", error)
-        recent = self._last_fault_mono is not None and (
-            time.monotonic() - self._last_fault_mono < DEGRADED_WINDOW_S
+        publishers = self._transport.publishers
+        return self.runner.health(
+            starting=starting,
+            uptime_s=time.monotonic() - self.started_mono,
+            received={p.name: p.subscriber.received for p in self._ports},
+            published={stream: p.published for stream, p in publishers.items()},
+            rates_hz={stream: round(p.rate.rate_hz(), 3) for stream, p in publishers.items()},
+            transport_details=self._transport_details(),
+            ports=[p.name for p in self._ports],
         )
-        return ServiceState.DEGRADED if state is ServiceState.READY and recent else state
 
-    def _executor_details(self) -> dict[str, float | int | str | bool | None]:
-        details: dict[str, float | int | str | bool | None] = {
-            f"executor.{name}": count for name, count in self._counts.items()
-        }
-        details["executor.graph_ready"] = self._graph_ready_done
-        details["executor.delayed_emits"] = len(self._delayed)
+    def _transport_details(self) -> Details:
+        details: Details = {"executor.delayed_emits": len(self._transport.delayed)}
         details["executor.callback_errors"] = sum(p.subscriber.callback_errors for p in self._ports)
         for port in self._ports:
             details[f"executor.dropped.{port.name}"] = port.subscriber.dropped
             details[f"executor.queued.{port.name}"] = len(port.subscriber.queue)  # a soak watches these
-        for key, count in self._rejections.items():
-            details[f"executor.rejected.{key}"] = count
         if self._log_publisher is not None:
             details["executor.log_lines"] = self._log_publisher.published
         if self._recording is not None:
