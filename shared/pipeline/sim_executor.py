@@ -30,6 +30,7 @@ import math
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,7 @@ from shared.pipeline.core import NodeRunner, Problem
 from shared.pipeline.node import NS, Node
 
 _DELIVERY, _TIMER = 0, 1
+_NO_SESSIONS: Mapping[str, int] = MappingProxyType({})
 
 Tap = Callable[[str, Message, int], None]  # (stream "service/stream", message, time [ns])
 
@@ -117,6 +119,7 @@ class SimExecutor:
         self._seq: Counter[str] = Counter()
         self._taps: list[Tap] = []
         self.faults: list[str] = []  # handlers that raised: "service: where raised ..."
+        self._live = {s: MappingProxyType({sim_sender(s): 1}) for s in self.by_name}
         self.runners = {
             n.service: NodeRunner(
                 n,
@@ -149,9 +152,9 @@ class SimExecutor:
         """Call ``callback`` with every published message (a recorder, a test's probe)."""
         self._taps.append(callback)
 
-    def _sessions(self, service: str) -> dict[str, int]:
+    def _sessions(self, service: str) -> Mapping[str, int]:
         """Each service of the graph has one session (see the module docstring)."""
-        return {sim_sender(service): 1} if service in self.by_name else {}
+        return self._live.get(service, _NO_SESSIONS)
 
     def _problem(self, service: str, problem: Problem) -> None:
         if problem.counter == "handler_errors":
@@ -210,11 +213,9 @@ class SimExecutor:
 
         def deliver() -> None:
             self.stats.delivered[key] += 1
-            cap = runner.node.input_max_bytes(port)
-            if payload is not None and len(payload) > cap:
-                source = runner.node.sources[port]
+            if payload is not None and len(payload) > (cap := runner.node.input_max_bytes(port)):
                 over = ValueError(f"payload of {len(payload)} bytes, over the cap of {cap}")
-                runner.refuse(port, source, over, oversize=True)
+                runner.refuse(port, runner.node.sources[port], over, oversize=True)
                 return
             runner.take(port, message)
 
