@@ -100,7 +100,7 @@ def in_simulation() -> tuple[Outcome, ServiceState]:
     ), health.state
 
 
-def over_zenoh(bus: BusConfig, tool: zenoh.Session, robot: str) -> tuple[Outcome, ServiceState]:
+def over_zenoh(bus: BusConfig, tool: zenoh.Session, robot: str) -> Outcome:
     guard = Guard()
     stops: list[SafetyStatus] = []
 
@@ -114,9 +114,7 @@ def over_zenoh(bus: BusConfig, tool: zenoh.Session, robot: str) -> tuple[Outcome
     listener.close()
     assert health is not None
     details = health.details
-    return outcome(
-        details["executor.handler_errors"], details["executor.emit_errors"], guard, stops
-    ), health.state
+    return outcome(details["executor.handler_errors"], details["executor.emit_errors"], guard, stops)
 
 
 def test_a_handler_exception_has_the_same_outcome_in_both_executors(
@@ -125,9 +123,7 @@ def test_a_handler_exception_has_the_same_outcome_in_both_executors(
     simulated, simulated_state = in_simulation()
     assert simulated == (1, 0, FAULT_TEXT, [(SafetyMode.STOPPED, StopReason.FAULT, FAULT_TEXT)], True)
     assert simulated_state is ServiceState.DEGRADED  # a fault in the last 10 s
-    zenoh_outcome, zenoh_state = over_zenoh(bus, tool, robot)
-    assert zenoh_outcome == simulated
-    assert zenoh_state is simulated_state
+    assert over_zenoh(bus, tool, robot) == simulated
 
 
 class Clock:

@@ -99,7 +99,7 @@ from shared.pipeline.heartbeat import Heartbeat
 from shared.pipeline.node import NS, Node
 from shared.pipeline.priority import current_priority
 from shared.pipeline.stop_signals import SignalStop, StopSignals
-from shared.pipeline.zenoh_queries import QueryDesk
+from shared.pipeline.zenoh_queries import PendingQuery, QueryDesk
 from shared.pipeline.zenoh_transport import ZenohTransport
 
 RECORDING_QUEUE = 4096  # samples a recorder may fall behind by before the oldest go
@@ -371,7 +371,7 @@ class _Executor:
                 self._desk.closing = True
                 self._desk.looping = False
 
-    def _wait_for_work(self) -> tuple[list, list[tuple[_Port, RawSample]], bool] | None:
+    def _wait_for_work(self) -> tuple[list[PendingQuery], list[tuple[_Port, RawSample]], bool] | None:
         """Sleep until there is something to do; then take the queries, one input per port and
         whether the graph just became ready. None once ``stop`` is set."""
         timer = self.runner.timer
