@@ -141,7 +141,7 @@ class NodeRunner:
         self._report = report
         self.counts = {"handler_errors": 0, "emit_errors": 0, "publish_errors": 0, "timer_overruns": 0}
         self.rejections: Counter[str] = Counter()  # "port.reason"
-        self.rejected: Counter[str] = Counter()  # per port: refused, and no fault of the timing
+        self.rejected: Counter[str] = Counter()  # per port (a sender unknown before graph-ready: not)
         self.errors: deque[str] = deque(maxlen=MAX_ERRORS)
         self.graph_ready_done = False
         self.timer: TimerGrid | None = None
