@@ -40,10 +40,11 @@ from typing import TYPE_CHECKING, Any, ClassVar, Literal
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from services.safety_limits import BRIDGE_BOX, task_bounds
 from shared.command_gate import CommandGate, Latch, LatchReason
 from shared.controllers.base import TwistBounds
 from shared.devices.arm import Arm, ArmConnectionError, ArmError
-from shared.devices.kortex import KortexConfig
+from shared.devices.kortex import KortexArm, KortexConfig, load_kortex_api
 from shared.devices.kortex_socket import socket_kortex_api
 from shared.messages import (
     AppliedReason,
@@ -60,9 +61,7 @@ from shared.safety import SafetyMode
 if TYPE_CHECKING:
     from services.graph import GraphConfig
 
-# The authors' box (shared.controllers.base.TwistBounds) with v_x within the Gen3's 0.5 m/s: the
-# bridge's box, inside which the graph's vmax holds it tighter still.
-_DEFAULT = TwistBounds((-0.5, *TwistBounds().lower[1:]), (0.5, *TwistBounds().upper[1:]))
+_DEFAULT = BRIDGE_BOX  # services/safety_limits.py
 # v_y, v_z [m/s] and w_x, w_y, w_z [rad/s] per m/s of the graph's vmax (services/safety_limits.py).
 DEFAULT_VMAX_MULTIPLES = (3.0, 2.5, 0.0, 25.0, 250.0)
 MIN_KORTEX_RATE_HZ = 100.0  # the Kortex arm's joint states are read on the bridge's timer
@@ -424,9 +423,6 @@ def kortex_arm(graph: GraphConfig) -> Arm:
     with ``client = "fake"``, the fake one in this process, at the trial's start if the graph has
     a [simulation], on the bridge's own clock (simulated time in `vbt run`, the wall clock over
     Zenoh)."""
-    from services.safety_limits import task_bounds
-    from shared.devices.kortex import KortexArm, load_kortex_api
-
     k = graph.bridge.kortex
     if k.client == "kortex_api":
         load_kortex_api()  # KortexUnavailableError (a ValueError: `vbt service` exits 2)
@@ -462,7 +458,6 @@ ARMS: dict[str, Callable[[GraphConfig], Arm]] = {"sim": sim_arm, "kortex": korte
 def build(graph: GraphConfig) -> BridgeNode:
     """The bridge of a graph, with the arm ``bridge.arm`` names, the controller's period and its
     resume rule, held to the task's bounds."""
-    from services.safety_limits import task_bounds
 
     return BridgeNode(
         graph.bridge,

@@ -30,6 +30,11 @@ if TYPE_CHECKING:
 # tool): no twist bound may exceed them.
 ARM_MAX_LINEAR_MPS = 0.5
 ARM_MAX_ANGULAR_RAD_S = math.radians(90.0)
+# The bridge's box: the authors' (shared.controllers.base.TwistBounds) with v_x within the Gen3's
+# speed limit; inside it the graph's vmax holds the bridge tighter still (task_bounds).
+BRIDGE_BOX = TwistBounds(
+    (-ARM_MAX_LINEAR_MPS, *TwistBounds().lower[1:]), (ARM_MAX_LINEAR_MPS, *TwistBounds().upper[1:])
+)
 AXES = ("v_x", "v_y", "v_z", "w_x", "w_y", "w_z")
 OVERRIDE = "unsafe_override = true"
 

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from services.safety_limits import BRIDGE_BOX
 from services.tools.report_files import (
     RecordingFile,
     ReportError,
@@ -34,7 +35,7 @@ from services.tools.report_files import (
     read_file,
 )
 from services.tools.report_sanity import Skipped, sane_messages
-from shared.controllers.base import TwistBounds
+from shared.controllers.base import ControllerConfig
 from shared.kinematics import Gen3Kinematics
 from shared.messages import (
     AppliedTwist,
@@ -50,15 +51,16 @@ from shared.messages import (
     decode,
 )
 from shared.recording import RecordedMessage, RecordingError
-from shared.safety import SafetyMode
+from shared.safety import SafetyConfig, SafetyMode
 from shared.sim.scenarios import Scenario
 from shared.sim.trial import trial_pushes
-from shared.tactile_model import XI
+from shared.tactile_model import XI, SensorIntrinsics
 
-XI_DESIRED = (0.0, 0.0, 0.0, 0.020)
-CONTACT_BAND = (0.0182, 0.022)
-BAND_MARGIN = 0.5e-3
-Z_REST = 0.022  # the gel at rest: the contact point without an estimate (as the touch world does)
+# Where a recording's metadata leaves them out: the shipped defaults, defined where they are used.
+XI_DESIRED = ControllerConfig().xi_desired
+CONTACT_BAND = SafetyConfig().contact_band
+BAND_MARGIN = SafetyConfig().band_margin
+Z_REST = SensorIntrinsics().z_rest  # the gel at rest: the contact point without an estimate
 
 
 def _json(text: str) -> dict[str, Any] | None:
@@ -98,7 +100,7 @@ class Settings:
         safety = controller.get("safety") or {}
         bridge = g.get("bridge") or {}
         simulation = g.get("simulation") or {}
-        default = TwistBounds()
+        default = BRIDGE_BOX  # the bridge's box where the graph names none
         lower = _floats(bridge.get("twist_lower"), 6, default.lower)
         upper = _floats(bridge.get("twist_upper"), 6, default.upper)
         vmax = controller.get("vmax_mps") or (scenario or {}).get("vmax_mps")
