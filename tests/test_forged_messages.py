@@ -173,6 +173,9 @@ def test_the_controllers_own_id_with_bad_stamps_or_numbers_moves_nothing(
     with running([bridge, Commander(0.0)], robot, bus, ["bridge", "controller"], tool=tool):
         assert wait_until(lambda: health(tool, robot, "bridge").details.get("bound") is not None, 10.0)
         zid, epoch = controller_session(tool, robot)
+        # The real controller past its first numbers, so that number 0 is a replay (on a busy
+        # machine the bridge may bind before the stand-in's first twist).
+        assert wait_until(lambda: any(m.command_seq >= 3 for _, m in list(applied.items)), 30.0)
         t0 = time.monotonic()
 
         def twist(stamp: int, seq: int, sender: str = zid, e: int = epoch) -> bytes:
