@@ -410,11 +410,17 @@ def test_a_killed_segmenter_stops_the_arm_is_restarted_and_the_run_completes(tmp
     twists = [decode(TwistCommand, p) for _, _, p in recorded(paths, setup.robot, "controller/twist")]
     held = [t for t in twists if stop.since_ns <= t.header.stamp_ns < resumed.header.stamp_ns]
     assert held and all(np.all(np.asarray(t.twist) == 0.0) for t in held)
-    # It moved again only on a frame the new segmenter measured.
+    # It moved again only on a frame measured after the stop: the new segmenter's, where the kill
+    # brought the stop; where a stop was under way at the kill, maybe one the old segmenter
+    # measured between the stop and the kill.
     measured = recorded(paths, setup.robot, "segmenter/measurement")
     last = max(log for log, _, _ in measured if log < t_kill_ns)
     first, first_capture = min((log, stamp) for log, stamp, _ in measured if log > t_kill_ns)
-    assert resumed.header.stamp_ns > first_capture > t_kill_ns
+    assert first_capture > t_kill_ns
+    if stop.since_ns >= t_kill_ns:
+        assert resumed.header.stamp_ns > first_capture
+    else:
+        assert any(stop.since_ns < stamp < resumed.header.stamp_ns for _, stamp, _ in measured)
     print(
         f"\nkill at t {(t_kill_ns - run_start_ns) / 1e9:.2f} s ({progress_m * 1e3:.0f} mm); "
         f"stop ({stop.reason.value}) at t {t_stop:.2f} s, "
