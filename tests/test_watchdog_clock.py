@@ -80,10 +80,18 @@ class Deadman:
         self.items.append(decode(AppliedTwist, sample.payload))
 
     def stop(self) -> AppliedTwist | None:
-        return next((m for m in list(self.items) if m.reason is AppliedReason.DEADMAN), None)
+        """The deadman's first stop after the last commanded twist (one may come earlier, when load
+        holds the stand-in's twists up past the deadman: stopping then is right, and not measured)."""
+        items = list(self.items)
+        last = max((i for i, m in enumerate(items) if self._commanded(m)), default=-1)
+        return next((m for m in items[last + 1 :] if m.reason is AppliedReason.DEADMAN), None)
 
     def last_command(self) -> AppliedTwist:
-        return [m for m in self.items if m.command_seq is not None and np.any(m.twist)][-1]
+        return [m for m in self.items if self._commanded(m)][-1]
+
+    @staticmethod
+    def _commanded(m: AppliedTwist) -> bool:
+        return m.command_seq is not None and bool(np.any(m.twist))
 
     def close(self) -> None:
         self._sub.close()
