@@ -119,6 +119,7 @@ class Child:
     last_answer: float | None = None  # when its health last answered (monotonic), since its start
     hangs: int = 0  # times it was found hung and killed (each then restarted)
     hung: bool = False  # found hung, killed, not yet restarted
+    stopped_since: float | None = None  # when it was first seen stopped by a signal (monotonic)
     _reader: threading.Thread | None = None
 
     def start(self) -> None:
@@ -133,7 +134,7 @@ class Child:
         self.pids.append(self.process.pid)
         self.started_at = time.monotonic()
         self.restart_at = None
-        self.last_answer, self.hung = None, False
+        self.last_answer, self.hung, self.stopped_since = None, False, None
         assert self.process.stdout is not None
         self._reader = threading.Thread(
             target=_prefix_lines, args=(self.name, self.process.stdout), name=f"log-{self.name}", daemon=True
@@ -182,9 +183,17 @@ class Child:
 
     def is_hung(self, now: float, hung_after_s: float) -> bool:
         """Running, yet its health silent for ``hung_after_s`` (``STARTUP_HUNG_S`` before a first
-        answer): stopped (SIGSTOP), deadlocked, or stuck in a handler."""
+        answer): stopped (SIGSTOP), deadlocked, or stuck in a handler. One seen stopped by a signal
+        for ``hung_after_s`` is hung even before its first answer: that cannot be a slow start."""
         if not self.alive() or self.hung:
             return False
+        stopped = self.process is not None and process_stopped(self.process.pid)
+        if not stopped:
+            self.stopped_since = None
+        elif self.stopped_since is None:
+            self.stopped_since = now
+        if self.stopped_since is not None and now - self.stopped_since > hung_after_s:
+            return True
         limit = hung_after_s if self.last_answer is not None else max(hung_after_s, STARTUP_HUNG_S)
         return self.unanswered_s(now) > limit
 
@@ -219,6 +228,17 @@ class Child:
             self._reader.join(timeout=1.0)
         self.exits.append(p.returncode)
         self.process = None
+
+
+def process_stopped(pid: int) -> bool:
+    """Whether the process is stopped by a signal (SIGSTOP, SIGTSTP) or a tracer, as Linux's
+    ``/proc/PID/stat`` says; False where there is no such file (another OS, a process gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    # "pid (comm) state ...": comm may hold spaces and parentheses, the state follows the last ")".
+    return stat[stat.rfind(")") + 2 : stat.rfind(")") + 3] in ("T", "t")
 
 
 def _signal_group(pid: int, sig: signal.Signals) -> None:
@@ -560,9 +580,12 @@ class Supervisor:
     def _restart_hung(self, now: float) -> None:
         for child in self.children.values():
             if child.name != ROUTER and child.is_hung(now, self.hung_after_s):
+                stopped = (
+                    "" if child.stopped_since is None else f", stopped for {now - child.stopped_since:.1f} s"
+                )
                 _log(
                     f"{child.name} (pid {child.pid}) is hung: its health has not answered for "
-                    f"{child.unanswered_s(now):.1f} s; killing it"
+                    f"{child.unanswered_s(now):.1f} s{stopped}; killing it"
                 )
                 child.kill_hung()
 

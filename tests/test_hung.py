@@ -6,13 +6,15 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import time
 import uuid
 from pathlib import Path
 
 from services.graph import FEATURE_GRAPH, GraphConfig, load_graph
+from services.supervisor import STARTUP_HUNG_S, Child, process_stopped
 from services.tools.status import collect_status
-from tests.helpers import free_port
+from tests.helpers import free_port, wait_until
 from tests.test_up import ALL_UP, Setup, Up, assert_nothing_left, read_summary, write_scenario
 
 HUNG_AFTER_S = 4.0
@@ -69,3 +71,33 @@ def test_a_stopped_service_is_said_hung_and_restarted(tmp_path: Path) -> None:
     services = read_summary(setup)["services"]
     assert services["controller"]["hangs"] == 1 and services["controller"]["restarts"] == 1
     assert all(s["hangs"] == 0 for n, s in services.items() if n != "controller"), services
+
+
+def test_a_service_stopped_before_its_first_answer_is_hung_after_hung_after_not_startup() -> None:
+    """A restarted service stopped (SIGSTOP) before its health first answers: hung once seen
+    stopped for ``hung_after_s``, not only after ``STARTUP_HUNG_S`` (a slow start it cannot be);
+    one that is merely slow to answer still has ``STARTUP_HUNG_S``, and SIGCONT starts the count
+    again."""
+    child = Child("controller", [sys.executable, "-c", "import time; time.sleep(120)"], dict(os.environ))
+    child.start()
+    try:
+        assert child.pid is not None
+        t0 = time.monotonic()
+        assert not child.is_hung(t0 + HUNG_AFTER_S + 1.0, HUNG_AFTER_S)  # silent, running: a slow start
+        os.kill(child.pid, signal.SIGSTOP)
+        assert wait_until(lambda: process_stopped(child.pid), 5.0)
+        assert not child.is_hung(t0, HUNG_AFTER_S)  # first seen stopped now
+        assert not child.is_hung(t0 + HUNG_AFTER_S - 0.5, HUNG_AFTER_S)
+        assert child.is_hung(t0 + HUNG_AFTER_S + 0.5, HUNG_AFTER_S)
+        os.kill(child.pid, signal.SIGCONT)
+        assert wait_until(lambda: not process_stopped(child.pid), 5.0)
+        assert not child.is_hung(t0 + HUNG_AFTER_S + 1.0, HUNG_AFTER_S)  # running again: not stopped
+        assert child.stopped_since is None
+        assert child.is_hung(t0 + STARTUP_HUNG_S + 1.0, HUNG_AFTER_S)  # yet silent past the start limit
+    finally:
+        child.stop(wait_s=2.0)
+
+
+def test_a_process_gone_or_running_is_not_stopped() -> None:
+    assert not process_stopped(os.getpid())
+    assert not process_stopped(2**22 + 12345)  # above Linux's largest pid: no such process
