@@ -22,10 +22,9 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import ClassVar
 
 import numpy as np
 
@@ -37,14 +36,12 @@ from shared.bus import RawSample, data_key, open_session, subscribe_robot  # noq
 from shared.messages import (  # noqa: E402
     AppliedReason,
     AppliedTwist,
-    SafetyStatus,
-    TwistCommand,
     decode,
 )
 from shared.pipeline.config import BusConfig  # noqa: E402
-from shared.pipeline.node import NS, Emit, Emits, Node, Output, StreamKind  # noqa: E402
+from shared.pipeline.node import NS, Node  # noqa: E402
 from shared.pipeline.zenoh_executor import run_node  # noqa: E402
-from shared.safety import SafetyMode  # noqa: E402
+from shared.sim.stand_ins import StandInController  # noqa: E402
 
 RATE_HZ = 10_000.0
 # The attacker: a plain Zenoh client putting forged twists at the rate in batches of 100 until
@@ -76,29 +73,6 @@ session.close()
 """
 LONG, SHORT = 20, 2
 FORWARD = np.array([0.001, 0, 0, 0, 0, 0.0])
-
-
-class Commander(Node):
-    """A controller commanding 1 mm/s at 50 Hz while ``silent`` is clear."""
-
-    service = "controller"
-    outputs: ClassVar[Mapping[str, Output]] = {
-        "twist": Output(TwistCommand, StreamKind.COMMAND),
-        "safety": Output(SafetyStatus),
-    }
-
-    def __init__(self) -> None:
-        super().__init__(50.0)
-        self.silent = threading.Event()
-
-    def on_timer(self, now_ns: int) -> Emits:
-        if self.silent.is_set():
-            return []
-        status = SafetyStatus(header=self.header(now_ns), mode=SafetyMode.RUNNING, since_ns=self.epoch_ns)
-        return [
-            Emit("twist", TwistCommand(header=self.header(now_ns), twist=FORWARD)),
-            Emit("safety", status),
-        ]
 
 
 def free_port() -> int:
@@ -168,7 +142,7 @@ def run(long: bool, repeats: int | None = None, rate_hz: float = RATE_HZ) -> dic
             key = data_key(robot, "controller", "twist")
             for k in range(2 * n):
                 kind = "quiet" if k % 2 == 0 else "flooded"
-                commander = Commander()
+                commander = StandInController()
                 applied.clear()
                 with nodes_running(
                     [build_node("bridge", graph), commander], robot, bus, ["bridge", "controller"]

@@ -44,22 +44,19 @@ sys.path.insert(0, str(REPO))
 from services.graph import FEATURE_GRAPH, build_node, load_graph  # noqa: E402
 from shared.messages import (  # noqa: E402
     MAX_STAMP_NS,
-    AppliedReason,
-    AppliedTwist,
     ContourMeasurement,
     FeatureEstimate,
     Header,
     JointState,
     Message,
     MessageError,
-    SafetyStatus,
     TwistCommand,
     decode,
     encode,
 )
 from shared.pipeline.node import NS, Emit, Node  # noqa: E402
 from shared.pipeline.trust import SequenceCheck, input_problem  # noqa: E402
-from shared.safety import SafetyMode  # noqa: E402
+from shared.sim.stand_ins import sample_message  # noqa: E402
 
 LONG, SHORT = 100_000, 300
 T0_NS = 1_800_000_000 * NS  # the fake wall clock's start (2027)
@@ -75,38 +72,6 @@ KEYS = (
     ("estimator", "joint_state"),
     ("estimator", "measurement"),
 )
-
-
-def valid(model: type[Message], header: Header) -> Message:
-    """A message of ``model`` that the type accepts (the fuzzing then spoils it)."""
-    if model is TwistCommand:
-        return TwistCommand(header=header, twist=np.array([0.004, 0.0, 0, 0, 0, 0.1]))
-    if model is SafetyStatus:
-        return SafetyStatus(header=header, mode=SafetyMode.RUNNING, since_ns=max(0, header.stamp_ns - NS))
-    if model is AppliedTwist:
-        return AppliedTwist(header=header, twist=np.zeros(6), reason=AppliedReason.COMMAND, command_seq=1)
-    if model is JointState:
-        return JointState(header=header, q=np.full(7, 0.1), q_dot=np.zeros(7))
-    if model is ContourMeasurement:
-        return ContourMeasurement(
-            header=header,
-            contact=True,
-            s1=np.array([100.0, 120.0, 0.02]),
-            s2=np.array([220.0, 120.0, 0.02]),
-            xi=np.array([0.0, 0.0, 0.0, 0.02]),
-            covariance=np.eye(6),
-        )
-    if model is FeatureEstimate:
-        x = np.array([100.0, 120.0, 0.02, 220.0, 120.0, 0.02, 0.0, 0.0, 0.0, 0.02])
-        return FeatureEstimate(
-            header=header,
-            initialized=True,
-            x=x,
-            P=np.eye(10) * 1e-6,
-            last_contact_stamp_ns=header.stamp_ns,
-            last_measurement_stamp_ns=header.stamp_ns,
-        )
-    raise ValueError(f"no template for {model.__name__}")
 
 
 def wire(message: Message, **fields: Any) -> bytes:
@@ -159,7 +124,7 @@ class Fuzzer:
         return Header(**fields)
 
     def message(self, now_ns: int, **changes: Any) -> Message:
-        return valid(self.model, self.header(now_ns, **changes))
+        return sample_message(self.model, self.header(now_ns, **changes))
 
     def draw(self, now_ns: int) -> tuple[str, bytes]:
         kind, make = self.kinds[int(self.rng.integers(len(self.kinds)))]
@@ -177,7 +142,7 @@ class Fuzzer:
         m = self.message(now_ns)
         if choice == 0:  # another message type, from the trusted sender
             other = TwistCommand if self.model is not TwistCommand else JointState
-            return encode(valid(other, m.header))
+            return encode(sample_message(other, m.header))
         if choice == 1:
             return msgpack.packb([1, 2, 3])
         field = next(iter(set(type(m).model_fields) - {"header"}))
@@ -265,7 +230,7 @@ class Harness:
         model = node.inputs[port].message
         source = node.sources[port].split("/")[0]
         header = Header(stamp_ns=self.now_ns, seq=REPLAY_SEQ, sender=SENDERS[source], epoch=EPOCH)
-        message = valid(model, header)
+        message = sample_message(model, header)
         if model is TwistCommand:
             message = TwistCommand(header=header, twist=np.zeros(6))
         elif model is ContourMeasurement:

@@ -15,6 +15,7 @@ from services.graph import FEATURE_GRAPH, GraphConfig, build_node, load_graph
 from shared.bus import RawSample, alive_key, query_health, subscribe_robot
 from shared.messages import AppliedTwist, TwistCommand, decode, encode
 from shared.pipeline.config import BusConfig
+from shared.sim.stand_ins import sample_message
 from tests.helpers import Impersonation, load_benchmark, running
 
 
@@ -64,7 +65,7 @@ def test_drill_c_over_zenoh_the_bridge_takes_a_few_hundred_bad_payloads_a_key_an
         for port in ("twist", "safety"):
             key = f"vbt/{robot}/controller/{port}"
             model = bridge.inputs[port].message
-            baseline = drill.valid(model, controller.header(seq=drill.REPLAY_SEQ))
+            baseline = sample_message(model, controller.header(seq=drill.REPLAY_SEQ))
             if model is TwistCommand:
                 baseline = TwistCommand(header=baseline.header, twist=np.zeros(6))
             tool.put(key, encode(baseline))

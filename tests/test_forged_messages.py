@@ -3,7 +3,7 @@ ends refused, counted by reason, with the arm still.
 
 The real bridge (on the simulated Gen3), controller, estimator and referee of the feature-level
 graph run under ``run_node`` in threads of this process, each a client of a router on a free
-port; a stand-in controller (``Commander``) is the session the bridge binds to. The tool session
+port; a stand-in controller (``StandInController``) is the session the bridge binds to. The tool session
 plays the attacker: first as a stranger (its own session id), then copying the controller's
 session id and epoch exactly (what access control keeps off the keys: here the bridge's own
 checks of stamp and sequence must still refuse it).
@@ -13,8 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Mapping
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -44,8 +43,10 @@ from shared.messages import (
     encode,
 )
 from shared.pipeline.config import BusConfig
-from shared.pipeline.node import NS, Emit, Emits, Node, Output, StreamKind
+from shared.pipeline.node import NS
 from shared.safety import SafetyMode
+from shared.sim.stand_ins import FORWARD as CREEP
+from shared.sim.stand_ins import StandInController
 from tests.helpers import Impersonation, running, wait_until
 
 FORWARD = np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0])  # 0.2 m/s: what the attacker asked for
@@ -58,29 +59,7 @@ def graph(robot: str, resume: str = "auto") -> GraphConfig:
     return GraphConfig.model_validate(data)
 
 
-class Commander(Node):
-    """A stand-in controller: at 50 Hz a twist (``vx`` forward) and a RUNNING status."""
-
-    service = "controller"
-    outputs: ClassVar[Mapping[str, Output]] = {
-        "twist": Output(TwistCommand, StreamKind.COMMAND),
-        "safety": Output(SafetyStatus),
-    }
-    requests = ("resume",)
-
-    def __init__(self, vx: float) -> None:
-        super().__init__(50.0)
-        self.vx = vx
-        self.resumes = 0
-
-    def on_timer(self, now_ns: int) -> Emits:
-        twist = np.array([self.vx, 0, 0, 0, 0, 0.0])
-        status = SafetyStatus(header=self.header(now_ns), mode=SafetyMode.RUNNING, since_ns=self.epoch_ns)
-        return [Emit("twist", TwistCommand(header=self.header(now_ns), twist=twist)), Emit("safety", status)]
-
-    def on_request(self, name: str, now_ns: int) -> dict[str, Any]:
-        self.resumes += 1
-        return {"mode": "running", "resumes": False, "blocked_by": None}
+STILL = (0.0,) * 6  # a stand-in controller that commands standing still
 
 
 class Applied:
@@ -138,7 +117,7 @@ def test_a_strangers_running_status_and_twists_move_nothing(
     g = graph(robot)
     bridge = build_node("bridge", g)
     applied = Applied(tool, robot)
-    with running([bridge, Commander(0.0)], robot, bus, ["bridge", "controller"], tool=tool):
+    with running([bridge, StandInController(STILL)], robot, bus, ["bridge", "controller"], tool=tool):
         assert wait_until(lambda: health(tool, robot, "bridge").details.get("bound") is not None, 10.0)
         t0 = time.monotonic()
         stamp = time.time_ns()
@@ -170,7 +149,7 @@ def test_the_controllers_own_id_with_bad_stamps_or_numbers_moves_nothing(
     bridge = build_node("bridge", graph(robot))
     applied = Applied(tool, robot)
     key = data_key(robot, "controller", "twist")
-    with running([bridge, Commander(0.0)], robot, bus, ["bridge", "controller"], tool=tool):
+    with running([bridge, StandInController(STILL)], robot, bus, ["bridge", "controller"], tool=tool):
         assert wait_until(lambda: health(tool, robot, "bridge").details.get("bound") is not None, 10.0)
         zid, epoch = controller_session(tool, robot)
         # The real controller past its first numbers, so that number 0 is a replay (on a busy
@@ -282,14 +261,14 @@ def test_a_restarted_controller_moves_the_arm_only_after_a_resume(
     applied = Applied(tool, robot)
     services = ["bridge", "controller"]
     with running([bridge], robot, bus, services):
-        with running([Commander(0.001)], robot, bus, services, tool=tool):
+        with running([StandInController(CREEP)], robot, bus, services, tool=tool):
             assert wait_until(lambda: applied.moving() != [], 10.0), (
                 "the first controller never moved the arm"
             )
         assert wait_until(
             lambda: health(tool, robot, "bridge").details.get("latch_reason") == "controller_lost", 5.0
         )
-        with running([Commander(0.001)], robot, bus, services, tool=tool):
+        with running([StandInController(CREEP)], robot, bus, services, tool=tool):
             assert wait_until(lambda: health(tool, robot, "bridge").details.get("bound") is not None, 10.0)
             t_back = time.monotonic()
             time.sleep(1.0)  # a second of RUNNING and forward twists from the new controller

@@ -51,6 +51,7 @@ from shared.messages import (
 from shared.pipeline.config import BusConfig
 from shared.pipeline.node import Node
 from shared.safety import SafetyMode, StopReason
+from shared.sim.stand_ins import IMAGE_SHAPE, sample_message
 from tests.helpers import Impersonation, free_port, running, unique_robot, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -234,36 +235,11 @@ def patched(message: Message, **fields: object) -> bytes:
 
 
 H = Header(stamp_ns=1_000_000_000, seq=7, frame_id="t")
-W, HGT = 320, 240  # the GelSight Mini's image
+HGT, W = IMAGE_SHAPE
 
 
 def valid_message(model: type[Message]) -> Message:
-    if model is TwistCommand:
-        return TwistCommand(header=H, twist=np.array([0.001, 0, 0, 0, 0, 0.0]))
-    if model is AppliedTwist:
-        return AppliedTwist(header=H, twist=np.zeros(6), reason=AppliedReason.COMMAND, command_seq=3)
-    if model is JointState:
-        return JointState(header=H, q=np.full(7, 0.1), q_dot=np.zeros(7))
-    if model is ContourMeasurement:
-        return ContourMeasurement(
-            header=H,
-            contact=True,
-            s1=np.array([100.0, 120.0, 0.02]),
-            s2=np.array([220.0, 120.0, 0.02]),
-            xi=np.array([0.0, 0.0, 0.0, 0.02]),
-            covariance=np.eye(6),
-        )
-    if model is FeatureEstimate:
-        return FeatureEstimate(
-            header=H, initialized=False, x=np.full(10, np.nan), P=np.full((10, 10), np.nan)
-        )
-    if model is SafetyStatus:
-        return SafetyStatus(header=H, mode=SafetyMode.RUNNING, since_ns=1)
-    if model is TactileFrame:
-        return TactileFrame(
-            header=H, rgb=np.zeros((HGT, W, 3), np.uint8), depth_m=np.full((HGT, W), 0.02, np.float32)
-        )
-    raise AssertionError(f"no valid sample of {model.__name__}")
+    return sample_message(model, H)
 
 
 Bad = tuple[bytes, str]  # a payload and what its rejection must say

@@ -12,8 +12,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator, Mapping
-from typing import ClassVar
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -21,11 +20,11 @@ import zenoh
 
 from services.graph import FEATURE_GRAPH, GraphConfig, build_node, load_graph
 from shared.bus import RawSample, data_key, subscribe_robot
-from shared.messages import AppliedReason, AppliedTwist, Header, SafetyStatus, TwistCommand, decode, encode
+from shared.messages import AppliedReason, AppliedTwist, Header, TwistCommand, decode, encode
 from shared.pipeline.config import BusConfig
 from shared.pipeline.core import SteadyClock
-from shared.pipeline.node import NS, Emit, Emits, Node, Output, StreamKind
-from shared.safety import SafetyMode
+from shared.pipeline.node import NS
+from shared.sim.stand_ins import StandInController
 from tests.helpers import running, wait_until
 
 GENEROUS_S = 3.0  # far below the 10 s a wall-clock deadman would be off by
@@ -35,27 +34,6 @@ def graph(robot: str) -> GraphConfig:
     data = load_graph(FEATURE_GRAPH).with_changes(scenario="straight-edge").model_dump(mode="json")
     data["robot"] = robot
     return GraphConfig.model_validate(data)
-
-
-class Commander(Node):
-    """A controller that commands 1 mm/s forward at 50 Hz until ``silent`` is set."""
-
-    service = "controller"
-    outputs: ClassVar[Mapping[str, Output]] = {
-        "twist": Output(TwistCommand, StreamKind.COMMAND),
-        "safety": Output(SafetyStatus),
-    }
-
-    def __init__(self) -> None:
-        super().__init__(50.0)
-        self.silent = threading.Event()
-
-    def on_timer(self, now_ns: int) -> Emits:
-        if self.silent.is_set():
-            return []
-        twist = np.array([0.001, 0, 0, 0, 0, 0.0])
-        status = SafetyStatus(header=self.header(now_ns), mode=SafetyMode.RUNNING, since_ns=self.epoch_ns)
-        return [Emit("twist", TwistCommand(header=self.header(now_ns), twist=twist)), Emit("safety", status)]
 
 
 def test_the_steady_clock_ignores_steps_of_the_wall_clock() -> None:
@@ -98,9 +76,11 @@ class Deadman:
 
 
 @pytest.fixture
-def rig(bus: BusConfig, tool: zenoh.Session, robot: str) -> Iterator[tuple[Commander, Deadman, float]]:
+def rig(
+    bus: BusConfig, tool: zenoh.Session, robot: str
+) -> Iterator[tuple[StandInController, Deadman, float]]:
     g = graph(robot)
-    commander = Commander()
+    commander = StandInController()
     deadman = Deadman(tool, robot)
     with running([build_node("bridge", g), commander], robot, bus, ["bridge", "controller"], tool=tool):
         assert wait_until(
@@ -112,7 +92,7 @@ def rig(bus: BusConfig, tool: zenoh.Session, robot: str) -> Iterator[tuple[Comma
 
 @pytest.mark.parametrize("step_s", [10.0, -10.0])
 def test_a_wall_clock_step_mid_run_leaves_the_deadman_on_time(
-    rig: tuple[Commander, Deadman, float], monkeypatch: pytest.MonkeyPatch, step_s: float
+    rig: tuple[StandInController, Deadman, float], monkeypatch: pytest.MonkeyPatch, step_s: float
 ) -> None:
     commander, deadman, deadman_s = rig
     real = time.time_ns
@@ -127,7 +107,7 @@ def test_a_wall_clock_step_mid_run_leaves_the_deadman_on_time(
 
 
 def test_a_flood_on_the_twist_key_does_not_hold_up_the_deadman(
-    rig: tuple[Commander, Deadman, float], tool: zenoh.Session, robot: str
+    rig: tuple[StandInController, Deadman, float], tool: zenoh.Session, robot: str
 ) -> None:
     commander, deadman, deadman_s = rig
     key = data_key(robot, "controller", "twist")
