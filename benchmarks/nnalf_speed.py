@@ -22,14 +22,8 @@ import cv2
 import numpy as np
 import torch
 
-from shared.perception.nnalf import (
-    DEFAULT_WEIGHTS,
-    NnalfExtractor,
-    Segmenter,
-    UNetPlusPlus,
-    load_segmenter,
-    parameter_count,
-)
+from shared.perception.nnalf import DEFAULT_WEIGHTS, UNetPlusPlus, load_segmenter, parameter_count
+from shared.perception.nnalf_extractor import NnalfExtractor, Segmenter
 from shared.perception.render import RidgeProfile, TactileRenderer, ridge_depth_map
 from shared.tactile_model import SensorIntrinsics, TactileModel
 

@@ -22,13 +22,8 @@ import torch
 
 from services.tools.dataset_io import image_path
 from services.tools.train_segmenter import line_metrics, load_split, mean_iou
-from shared.perception.nnalf import (
-    NnalfExtractor,
-    Segmenter,
-    line_from_probability,
-    load_segmenter,
-    parameter_count,
-)
+from shared.perception.nnalf import line_from_probability, load_segmenter, parameter_count
+from shared.perception.nnalf_extractor import NnalfExtractor, Segmenter
 
 
 def main() -> None:

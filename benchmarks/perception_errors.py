@@ -116,7 +116,7 @@ def measure(
 ) -> tuple[list[FrameErrors], dict[str, int]]:
     """Every frame's errors (the first ``max_frames`` of each trial), in capture order per trial,
     and the frame count per scenario."""
-    from shared.perception.nnalf import make_nnalf_extractor  # torch only here
+    from shared.perception.nnalf_extractor import make_nnalf_extractor  # torch only here
 
     model = TactileModel()
     # One thread: on a shared 2-core machine torch's threads fight (seen: 0.5 s a frame with 2).

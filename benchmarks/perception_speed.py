@@ -33,7 +33,8 @@ from services.tools.provenance import machine_info, write_section
 from shared.perception.dataset import make_sample
 from shared.perception.extractors import make_extractor, normalise_depth
 from shared.perception.lines import line_to_features
-from shared.perception.nnalf import DEFAULT_WEIGHTS, NnalfExtractor, make_nnalf_extractor
+from shared.perception.nnalf import DEFAULT_WEIGHTS
+from shared.perception.nnalf_extractor import NnalfExtractor, make_nnalf_extractor
 from shared.perception.render import RidgeProfile, TactileRenderer, ridge_depth_map
 from shared.tactile_model import SensorIntrinsics, TactileModel
 

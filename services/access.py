@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from services.commands import add_command
 from services.graph import SERVICES, GraphConfig, load_graph, node_class
 from services.ros2 import access_keys
 from shared.access import ROS2_SERVICE, Ros2Keys, ServiceWiring, SubjectKind, acl_config, users
@@ -56,25 +57,6 @@ def ros2_keys(graph: GraphConfig) -> Ros2Keys | None:
         liveliness=tuple(keys["liveliness"]),
         asks=tuple(keys["query"]),
     )
-
-
-def resolve_bus_paths(data: dict[str, Any], base: Path) -> None:
-    """The graph file's credentials and certificate paths, relative to the file's folder."""
-    bus = data.get("bus")
-    if not isinstance(bus, dict):
-        return
-
-    def resolve(value: Any) -> Any:
-        if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
-            return str(base.resolve() / value)
-        return value
-
-    bus["credentials"] = resolve(bus.get("credentials", ""))
-    tls = bus.get("tls")
-    if isinstance(tls, dict):
-        for name in ("root_ca_certificate", "certificate", "private_key"):
-            if name in tls:
-                tls[name] = resolve(tls[name])
 
 
 def with_run_credentials(graph: GraphConfig, out: Path) -> GraphConfig:
@@ -167,7 +149,7 @@ def cmd_credentials(args: argparse.Namespace) -> int:
 
 def add_commands(subparsers: Any) -> None:
     """Register `vbt credentials create`."""
-    parser = subparsers.add_parser("credentials", help="make the bus's credentials file (access control)")
+    parser = add_command(subparsers, "credentials")
     sub = parser.add_subparsers(dest="action", required=True)
     create = sub.add_parser("create", help="write a credentials file with a fresh password per user")
     create.add_argument("file", help="where to write it (mode 0600)")

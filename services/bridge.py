@@ -46,6 +46,7 @@ from shared.controllers.base import TwistBounds
 from shared.devices.arm import Arm, ArmConnectionError, ArmError
 from shared.devices.kortex import KortexArm, KortexConfig, load_kortex_api
 from shared.devices.kortex_socket import socket_kortex_api
+from shared.kinematics import Gen3Kinematics
 from shared.messages import (
     AppliedReason,
     AppliedTwist,
@@ -56,7 +57,13 @@ from shared.messages import (
 )
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import FUTURE_TOLERANCE_NS, NS, Emit, Emits, Input, Node, Output, StreamKind
+from shared.pipeline.zenoh_executor import run_node
 from shared.safety import SafetyMode
+from shared.sim.arm_sim import ArmSimConfig, SimulatedArm, SimulatedGen3
+from shared.sim.fake_kortex import FAKE_HOME_Q_DEG, FakeGen3
+from shared.sim.touch_world import TouchWorld
+from shared.sim.trial import trial_pushes, trial_start
+from shared.tactile_model import TactileModel
 
 if TYPE_CHECKING:
     from services.graph import GraphConfig
@@ -401,11 +408,6 @@ class BridgeNode(Node):
 
 def sim_arm(graph: GraphConfig) -> Arm:
     """The simulated Gen3 at the trial's start."""
-    from shared.kinematics import Gen3Kinematics
-    from shared.sim.arm_sim import ArmSimConfig, SimulatedArm, SimulatedGen3
-    from shared.sim.touch_world import TouchWorld
-    from shared.sim.trial import trial_pushes, trial_start
-    from shared.tactile_model import TactileModel
 
     sim = graph.require_simulation("the simulated arm")
     scenario = sim.load_scenario()
@@ -429,14 +431,9 @@ def kortex_arm(graph: GraphConfig) -> Arm:
         return KortexArm(k, task_bounds(graph), load_kortex_api)
     if k.client == "fake_process":
         return KortexArm(k, task_bounds(graph), lambda: socket_kortex_api(k.connect_timeout_s))
-    from shared.sim.fake_kortex import FAKE_HOME_Q_DEG, FakeGen3
 
     q0 = np.radians(FAKE_HOME_Q_DEG)
     if graph.simulation is not None:
-        from shared.sim.touch_world import TouchWorld
-        from shared.sim.trial import trial_start
-        from shared.tactile_model import TactileModel
-
         sim = graph.simulation
         scenario = sim.load_scenario()
         kinematics = k.kinematics()
@@ -469,6 +466,4 @@ def build(graph: GraphConfig) -> BridgeNode:
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node
-
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

@@ -40,6 +40,7 @@ from shared.messages import (
 )
 from shared.pipeline.config import NodeConfig, Strict
 from shared.pipeline.node import FUTURE_TOLERANCE_NS, Emit, Emits, Input, Node, Output, StreamKind
+from shared.pipeline.zenoh_executor import run_node
 from shared.safety import EstimateView, SafetyConfig, SafetyMode, SafetyMonitor, StopReason, Verdict, assess
 from shared.tactile_model import TactileModel
 
@@ -311,6 +312,4 @@ def build(graph: GraphConfig, model: TactileModel | None = None) -> ControllerNo
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
-
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

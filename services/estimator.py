@@ -26,6 +26,7 @@ from shared.kinematics_codegen import SensorKinematics
 from shared.messages import ContourMeasurement, FeatureEstimate, JointState, ServiceState
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output
+from shared.pipeline.zenoh_executor import run_node
 from shared.tactile_model import N_STATES, TactileModel
 
 if TYPE_CHECKING:
@@ -198,6 +199,4 @@ def build(graph: GraphConfig, model: TactileModel | None = None) -> EstimatorNod
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
-
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

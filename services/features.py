@@ -24,6 +24,7 @@ from shared.kinematics_codegen import SensorKinematics
 from shared.messages import ContourMeasurement, JointState, ServiceState
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output
+from shared.pipeline.zenoh_executor import run_node
 from shared.sim.corner_sim import measure_corner
 from shared.sim.measurement_sim import FeatureSensorSim, corner_arcs, nearest_corner
 from shared.sim.scenarios import MeasurementConfig
@@ -154,6 +155,4 @@ def build(graph: GraphConfig, model: TactileModel | None = None) -> FeaturesNode
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
-
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

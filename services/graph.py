@@ -260,11 +260,28 @@ def node_class(name: str) -> type[Node]:
     return classes[name]
 
 
+def _resolve_bus_paths(data: dict[str, Any], base: Path) -> None:
+    """The graph file's credentials and certificate paths, relative to the file's folder."""
+    bus = data.get("bus")
+    if not isinstance(bus, dict):
+        return
+
+    def resolve(value: Any) -> Any:
+        if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
+            return str(base.resolve() / value)
+        return value
+
+    bus["credentials"] = resolve(bus.get("credentials", ""))
+    tls = bus.get("tls")
+    if isinstance(tls, dict):
+        for name in ("root_ca_certificate", "certificate", "private_key"):
+            if name in tls:
+                tls[name] = resolve(tls[name])
+
+
 def _prepare(data: dict[str, Any], base: Path) -> None:
     """Paths in the graph file are relative to the file."""
-    from services.access import resolve_bus_paths  # that module imports this one
-
-    resolve_bus_paths(data, base)
+    _resolve_bus_paths(data, base)
     sim = data.get("simulation")
     if isinstance(sim, dict) and isinstance(sim.get("scenario"), str):
         candidate = Path(sim["scenario"]).expanduser()

@@ -74,6 +74,7 @@ from shared.messages import LogLine, Message, MessageError, ServiceState, Tactil
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import NS, Emits, Node
 from shared.pipeline.shedding import SheddingConfig, ViewShedder
+from shared.pipeline.zenoh_executor import run_node
 
 if TYPE_CHECKING:
     from services.graph import GraphConfig
@@ -657,8 +658,6 @@ def adaptive_lz4(data: bytes | bytearray) -> bytes:
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
-
     keep_large_buffers()
     node = build(graph)
     node.clock = time.time_ns  # the executor's arrival times are the wall clock's

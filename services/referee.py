@@ -35,6 +35,7 @@ from shared.messages import (
 )
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output
+from shared.pipeline.zenoh_executor import run_node
 from shared.safety import SafetyMode
 from shared.sim.metrics import TrialMetrics, trial_metrics
 from shared.sim.touch_world import TouchReading, TouchWorld
@@ -288,6 +289,4 @@ def build(graph: GraphConfig, model: TactileModel | None = None) -> RefereeNode:
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
-
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

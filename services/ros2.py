@@ -24,11 +24,13 @@ from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol
 
 from pydantic import Field, field_validator
 
+from services.ros2_link import ZenohRos2Link
 from services.tools.operator import OPERATOR_REQUESTS, STOP_ORDER, operator_request
 from shared.bus import request_key, robot_pattern
 from shared.messages import FeatureEstimate, JointState, Message, ServiceState, TactileFrame, TwistCommand
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import NS, Emits, Input, Node, StreamKind
+from shared.pipeline.zenoh_executor import run_node
 from shared.ros2 import wire
 from shared.ros2.convert import TOPICS, Converter
 from shared.ros2.types import TRIGGER, RosTypes, ros_types
@@ -191,7 +193,6 @@ def access_keys(graph: GraphConfig) -> dict[str, list[str]]:
 
 def build(graph: GraphConfig) -> Ros2Node:
     """The ros2 service of a graph, with its Zenoh link on the graph's bus."""
-    from services.ros2_link import ZenohRos2Link  # the service's own Zenoh link: not for `vbt --help`
 
     config = graph.ros2
     types = ros_types(config.distro)
@@ -223,6 +224,4 @@ def build(graph: GraphConfig) -> Ros2Node:
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
-
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

@@ -25,6 +25,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from services.access import router_acl
+from services.commands import add_command
 from services.graph import load_graph
 from services.run_end import router_end
 from services.service import exit_with_parent
@@ -115,7 +116,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def add_commands(subparsers: Any) -> None:
     """Register `vbt router`."""
-    parser = subparsers.add_parser("router", help="run the Zenoh router the services connect to")
+    parser = add_command(subparsers, "router")
     parser.add_argument("--config", default=None, help="a graph file (its [bus] table is read)")
     parser.add_argument(
         "--parent-pid",

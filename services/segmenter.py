@@ -47,6 +47,7 @@ from shared.perception.extractors import Extractor, make_extractor
 from shared.perception.frame_measure import REASONS, frame_depth, measure_frame
 from shared.pipeline.config import NodeConfig
 from shared.pipeline.node import Emit, Emits, Input, Node, Output
+from shared.pipeline.zenoh_executor import run_node
 from shared.tactile_model import TactileModel
 
 COLOUR_MODEL_PATH = Path(shared.perception.__file__).parent / "data" / "colour_to_gradient.npz"
@@ -274,10 +275,9 @@ def build_segmenter(config: SegmenterConfig, model: TactileModel) -> SegmenterNo
         cv2.setNumThreads(config.threads)
     device = "cpu"
     if config.method == "nnalf":
-        from shared.perception.nnalf import make_nnalf_extractor  # torch only for NNaLF
-
-        try:
-            nnalf = make_nnalf_extractor(
+        try:  # torch is imported here, by the registry: only a process that runs NNaLF loads it
+            nnalf: Any = make_extractor(
+                "nnalf",
                 weights=config.weights,
                 threads=config.threads,
                 device=config.device,
@@ -304,6 +304,4 @@ def build_segmenter(config: SegmenterConfig, model: TactileModel) -> SegmenterNo
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
-
     run_node(build_segmenter(graph.segmenter, TactileModel()), graph.robot, graph.bus, graph.nodes)

@@ -48,6 +48,8 @@ from shared.messages import Header, JointState, ServiceState, TactileFrame
 from shared.perception.depth_from_rgb import ColourGradientModel, depth_from_rgb
 from shared.pipeline.config import NodeConfig, Strict
 from shared.pipeline.node import Emit, Emits, Input, Node, Output, StreamKind
+from shared.pipeline.zenoh_executor import run_node
+from shared.sim.camera import SimulatedGelSight
 
 if TYPE_CHECKING:  # this module imports the simulator only when a simulated camera is asked for
     from services.graph import GraphConfig
@@ -340,7 +342,6 @@ def build_sensor(
     if kind == "sim":
         if scenario is None:
             raise ValueError("sensor.source = 'sim' renders the scenario's object: give a scenario")
-        from shared.sim.camera import SimulatedGelSight  # the simulator only where it is asked for
 
         # Its own stream of random numbers, apart from the other simulated devices'.
         rng = np.random.default_rng([seed, trial, 3])  # 1: features, 2: the executor's links
@@ -371,6 +372,4 @@ def build(graph: GraphConfig) -> SensorNode:
 
 
 def main(graph: GraphConfig) -> None:
-    from shared.pipeline.zenoh_executor import run_node  # a service's own process only: not for `vbt --help`
-
     run_node(build(graph), graph.robot, graph.bus, graph.nodes)

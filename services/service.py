@@ -19,6 +19,7 @@ import sys
 from collections.abc import Callable
 from contextlib import ExitStack
 
+from services.commands import add_command
 from services.graph import SERVICES, load_graph
 from services.run_end import watch_for_end
 from shared.bus import BusError
@@ -71,7 +72,7 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    service = sub.add_parser("service", help="run one service of the graph (what `vbt up` starts for each)")
+    service = add_command(sub, "service")
     service.add_argument("name", choices=SERVICES, help="the service")
     service.add_argument("--config", default=None, help="the graph (default config/sim.toml)")
     service.add_argument(

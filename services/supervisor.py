@@ -37,6 +37,7 @@ from typing import IO, Any
 import numpy as np
 
 from services.access import register_live_run, unregister_live_run, with_run_credentials
+from services.commands import add_command
 from services.graph import DEFAULT_GRAPH, SERVICES, GraphConfig, load_graph
 from services.safety_limits import waived as unsafe_waived
 from services.sensor import command_line_source
@@ -740,9 +741,9 @@ def parse_only(text: str | None, graph: GraphConfig) -> list[str]:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    up = sub.add_parser(
+    up = add_command(
+        sub,
         "up",
-        help="run the pipeline: the router and one process per service, supervised",
         description="Start the router and every service of the graph (default config/sim.toml: the six "
         "services and the referee on the simulator, images in the loop) as their own processes; restart one "
         "that dies; in simulation end when the contour is done. Ctrl-C stops everything and still writes "

@@ -26,16 +26,14 @@ from shared.perception.lines import ContourLine, orientation_error_rad, position
 from shared.perception.nnalf import (
     DEFAULT_WEIGHTS,
     NnalfConfig,
-    NnalfExtractor,
     PerImageNormalise,
     ResNet18Encoder,
-    Segmenter,
     UNetPlusPlus,
     line_from_probability,
     load_segmenter,
-    make_nnalf_extractor,
     save_segmenter,
 )
+from shared.perception.nnalf_extractor import NnalfExtractor, Segmenter, make_nnalf_extractor
 from shared.perception.render import RidgeProfile, TactileRenderer, ridge_depth_map
 from shared.tactile_model import SensorIntrinsics, TactileModel
 
@@ -305,7 +303,7 @@ def test_train_checkpoints_and_resume(tmp_path: Path) -> None:
 
 def test_register_adds_the_vbt_command() -> None:
     parser = argparse.ArgumentParser()
-    ts.register(parser.add_subparsers(dest="command", required=True))
+    ts.add_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["train-segmenter", "--data", "d", "--val", "v", "--out", "o", "--resume"])
     assert args.func is ts.run and args.resume and args.epochs == 24
     assert ts._config_from_args(args) == NnalfConfig()  # architecture options left out: the defaults

@@ -18,13 +18,8 @@ import torch
 from shared.perception import nnalf_onnx
 from shared.perception.dataset import make_sample
 from shared.perception.lines import orientation_error_rad
-from shared.perception.nnalf import (
-    DEFAULT_WEIGHTS,
-    Segmenter,
-    load_segmenter,
-    make_nnalf_extractor,
-    resolve_backend,
-)
+from shared.perception.nnalf import DEFAULT_WEIGHTS, load_segmenter
+from shared.perception.nnalf_extractor import Segmenter, make_nnalf_extractor, resolve_backend
 from shared.tactile_model import TactileModel
 
 pytest.importorskip("onnxruntime")

@@ -22,7 +22,8 @@ from shared.estimator import EKFConfig
 from shared.kinematics import Gen3Kinematics
 from shared.messages import ContourMeasurement, Header, JointState, Message, ServiceState, TactileFrame
 from shared.perception.lines import ContourLine
-from shared.perception.nnalf import Segmenter, load_segmenter, make_nnalf_extractor, resize_rgb, to_tensor
+from shared.perception.nnalf import load_segmenter, resize_rgb, to_tensor
+from shared.perception.nnalf_extractor import Segmenter, make_nnalf_extractor
 from shared.pipeline.node import NS, Emit, Emits, Node, Output
 from shared.pipeline.sim_executor import SimExecutor
 from shared.sim.scenarios import Scenario, load_scenario

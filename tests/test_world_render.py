@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from shared.perception.nnalf import NnalfExtractor, make_nnalf_extractor
+from shared.perception.nnalf_extractor import NnalfExtractor, make_nnalf_extractor
 from shared.perception.render import RidgeProfile, TactileRenderer, ridge_depth_map
 from shared.sim import touch_world as tw
 from shared.sim.scenarios import load_scenario

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from services.bridge import ARMS
+from services.commands import add_command
 from services.graph import load_graph
 from services.segmenter import SegmenterConfig, build_segmenter
 from services.sensor import build_sensor, command_line_source, load_colour_model
@@ -789,10 +790,7 @@ def cmd_calibrate_mount(args: argparse.Namespace) -> int:
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Register the bring-up subcommands on the `vbt` parser."""
     graph_help = "the graph (default: config/real-robot.toml)"
-    p = sub.add_parser(
-        "calibrate-sensor",
-        help="fit the depth-from-RGB colour model from presses of a ball of known radius (guided)",
-    )
+    p = add_command(sub, "calibrate-sensor")
     p.add_argument("--ball-radius-mm", type=float, required=True, help="the calibration ball's radius [mm]")
     p.add_argument("--presses", type=int, default=8, help="usable presses to take (default 8)")
     p.add_argument("--config", default=None, help=graph_help)
@@ -812,10 +810,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     p.set_defaults(func=cmd_calibrate_sensor)
 
-    p = sub.add_parser(
-        "identify-contact-band",
-        help="press slowly onto an edge through the graph's arm and suggest the contact band on delta",
-    )
+    p = add_command(sub, "identify-contact-band")
     p.add_argument("--config", default=None, help=graph_help)
     p.add_argument("--source", default=None, help="the camera instead of the graph's")
     p.add_argument(
@@ -838,10 +833,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     p.set_defaults(func=cmd_identify_contact_band)
 
-    p = sub.add_parser(
-        "calibrate-mount",
-        help="fit sensor_in_tool (T_TC) from touches of an edge whose line in the base frame is known",
-    )
+    p = add_command(sub, "calibrate-mount")
     p.add_argument("--edge", required=True, help="the edge's line in the base frame: X,Y,Z,DX,DY,DZ [m]")
     p.add_argument("--touches", type=int, default=6, help="touches to take (default 6, at least 3)")
     p.add_argument("--config", default=None, help=graph_help)

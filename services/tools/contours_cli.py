@@ -12,13 +12,13 @@ import math
 import sys
 from pathlib import Path
 
+from services.commands import add_command
+from shared.sim.contour_bound import ContourBounds, check_contour
+from shared.sim.contour_gen import KINDS, ContourSpec, generate, parse_range, write_csv
 from shared.sim.scenarios import read_contour_csv
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    # The generator and the checks (some 40 ms of imports) only for these commands: not for `vbt --help`.
-    from shared.sim.contour_gen import KINDS, ContourSpec, generate, parse_range, write_csv
-
     try:
         lo, hi = parse_range(args.corners, "--corners")
         if hi >= 180.0:
@@ -54,8 +54,6 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from shared.sim.contour_bound import ContourBounds, check_contour  # not for `vbt --help`
-
     bounds = ContourBounds.for_sensor(ridge_width_m=args.ridge_width_mm * 1e-3)
     worst = 0
     for name in args.files:
@@ -77,9 +75,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    contours = sub.add_parser(
-        "contours", help="generate random contours; check one against the sensor's bounds"
-    )
+    contours = add_command(sub, "contours")
     verbs = contours.add_subparsers(dest="verb", required=True)
     gen = verbs.add_parser(
         "generate",

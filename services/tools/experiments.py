@@ -20,8 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from services.commands import add_command
 from services.graph import FEATURE_GRAPH, load_graph
 from services.tools.cluster import ClusterError, add_cluster_argument, trial_executor
+from services.tools.figures import write_trial_figures
 from services.tools.provenance import write_section
 from services.tools.run import run_trials, summary_json
 from shared.safety import CONTACT_BAND_M
@@ -41,7 +43,6 @@ class RunSpec:
 def _run(spec: RunSpec, out: Path, measurement_model: str | None = None) -> dict:
     """One `vbt run` (in a worker process): its summary, with figures under out/runs/;
     ``measurement_model`` ("measured" or "white") replaces the scenarios' own."""
-    from services.tools.figures import write_trial_figures  # matplotlib: not for `vbt --help`
 
     graph = None
     if measurement_model is not None:
@@ -316,9 +317,7 @@ def cmd_experiments(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    experiments = sub.add_parser(
-        "experiments", help="rerun the paper's simulation findings and write the tables"
-    )
+    experiments = add_command(sub, "experiments")
     experiments.add_argument("--only", nargs="+", default=None, help="experiments to run (default: all)")
     experiments.add_argument("--out", default=DEFAULT_OUT)
     experiments.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")

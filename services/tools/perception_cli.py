@@ -60,7 +60,7 @@ import numpy as np
 from tqdm import tqdm
 
 import shared.perception
-from services.tools import train_segmenter
+from services.commands import add_command
 from services.tools.dataset_io import DatasetReader, sample_id, write_index, write_sample
 from shared.perception.dataset import DOMAINS, SPLITS, make_sample
 from shared.perception.depth_from_rgb import ColourGradientModel, fit_colour_to_gradient
@@ -642,12 +642,7 @@ def _positive_int(text: str) -> int:
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Register the perception subcommands on the `vbt` parser."""
-    train = sub.add_parser(
-        "train-segmenter", help="train NNaLF's UNet++ segmenter (CPU, or CUDA when there is one)"
-    )
-    train_segmenter.add_arguments(train)
-    train.set_defaults(func=train_segmenter.run)
-    dataset = sub.add_parser("dataset", help="the labelled synthetic tactile dataset")
+    dataset = add_command(sub, "dataset")
     dataset_sub = dataset.add_subparsers(dest="dataset_command", required=True)
     make = dataset_sub.add_parser("make", help="render a labelled dataset (images, labels, index.json)")
     make.add_argument("--n", type=int, required=True, help="number of samples")
@@ -674,7 +669,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     depth_model.add_argument("--seed", type=int, default=0)
     depth_model.set_defaults(func=cmd_depth_model)
 
-    extract = sub.add_parser("extract", help="extract the contour of tactile PNG images (real or simulated)")
+    extract = add_command(sub, "extract")
     extract.add_argument("--method", choices=METHODS, required=True)
     extract.add_argument("--background", default=None, help="the sensor's no-contact image (PNG)")
     extract.add_argument("--overlay", default=None, help="folder for the images with the contour drawn")
@@ -697,7 +692,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     extract.add_argument("images", nargs="+", help="tactile images, 320 x 240 RGB")
     extract.set_defaults(func=cmd_extract)
 
-    evaluate = sub.add_parser("eval-extractors", help="Table I and Figure 7 of the extractors on a dataset")
+    evaluate = add_command(sub, "eval-extractors")
     evaluate.add_argument("--dataset", required=True, help="a folder written by `vbt dataset make`")
     evaluate.add_argument("--out", required=True, help="output folder")
     evaluate.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))

@@ -21,6 +21,7 @@ import os
 import sys
 from datetime import UTC, datetime
 
+from services.commands import add_command
 from shared.recording import RecordingError
 from shared.recording_info import ChannelInfo, RecordingInfo, info
 from shared.recording_recover import recover
@@ -183,15 +184,11 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Register `vbt info` and `vbt recover` on the `vbt` parser."""
-    show = sub.add_parser(
-        "info", help="what a recording holds: channels, counts, time range, gaps, its ending"
-    )
+    show = add_command(sub, "info")
     show.add_argument("file", help="an MCAP recording")
     show.add_argument("--json", action="store_true", help="print JSON instead of a table")
     show.set_defaults(func=cmd_info)
-    rec = sub.add_parser(
-        "recover", help="restore a recording cut short (a logger killed): every complete chunk"
-    )
+    rec = add_command(sub, "recover")
     rec.add_argument("file", help="the recording cut short")
     rec.add_argument("-o", "--out", required=True, help="the new, complete MCAP file")
     rec.add_argument("--force", action="store_true", help="overwrite OUT if it exists (never FILE)")

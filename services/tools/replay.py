@@ -66,15 +66,24 @@ from typing import Any
 
 import numpy as np
 
+from services.commands import add_command
+from services.graph import load_graph
+from services.tools.replay_live import replay_live, zenoh_text
+from services.tools.replay_recording import ReplayError, recorded_robot, recording_graph
+from services.tools.rerun import parse_rerun, rerun
+from services.tools.rerun_compare import rerun_summary, write_diff_csv
+from shared.bus import BusError, OpenCancelledError
+from shared.pipeline.config import check_robot_name
+from shared.recording import read_index
+
 BAD_INPUT = 2
 MAX_FAULTS_SAID = 5  # handler faults of a re-run listed on stderr (all of them in summary.json)
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "replay",
-        help="publish a recording on the bus (the pipeline runs on it live), or re-run the segmenter "
-        "and the estimator on it offline",
         # The module's docstring but its first and last paragraphs, in plain quotes.
         description=__doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0].replace("``", "'"),
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -126,15 +135,6 @@ def _say(text: str) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    # Imported here, not above: `vbt --help` imports this module, and these pull in Zenoh and
-    # every service's node.
-    from services.graph import load_graph
-    from services.tools.replay_live import replay_live, zenoh_text
-    from services.tools.replay_recording import ReplayError, recorded_robot
-    from shared.bus import BusError, OpenCancelledError
-    from shared.pipeline.config import check_robot_name
-    from shared.recording import read_index
-
     try:
         live_options = [
             name
@@ -200,13 +200,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _cmd_rerun(args: argparse.Namespace) -> int:
-    # Imported here, not above: `vbt --help` imports this module (see cmd_replay).
-    from services.graph import load_graph
-    from services.tools.replay_recording import recording_graph
-    from services.tools.rerun import parse_rerun, rerun
-    from services.tools.rerun_compare import rerun_summary, write_diff_csv
-    from shared.recording import read_index
-
     services = parse_rerun(args.rerun)
     recording = read_index(args.file)
     if args.config is not None:

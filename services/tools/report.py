@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from services.commands import add_command
 from services.tools.report_figures import write_figures
 from services.tools.report_files import ReportError
 from services.tools.report_html import format_value, index_html
@@ -113,9 +114,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    report = sub.add_parser(
+    report = add_command(
+        sub,
         "report",
-        help="figures, summary.json and a self-contained index.html from recordings",
         description="The paper's figures (path over the contour, each feature with its error and "
         "the contact band, the RMSE, the twist with its bounds, safety stops and pushes marked), "
         "DIR/summary.json and one self-contained DIR/index.html, from any recording: one file, the files "

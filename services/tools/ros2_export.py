@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from services.commands import add_command
 from services.ros2 import Ros2Config, namespace_of
 from shared.frame_codec import FRAME_ENCODING
 from shared.messages import (
@@ -175,9 +176,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    export = sub.add_parser(
-        "export", help="a recording as a ROS 2 bag (rosbag2, MCAP) that `ros2 bag play` plays"
-    )
+    export = add_command(sub, "export")
     export.add_argument("file", help="an MCAP recording (the logger's)")
     export.add_argument("--ros2", metavar="OUT", default=None, help="the rosbag2 folder to write")
     export.add_argument(

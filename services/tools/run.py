@@ -28,10 +28,12 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from services.commands import add_command
 from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, GraphConfig, build_nodes, load_graph
 from services.referee import RefereeNode
 from services.safety_limits import waived as unsafe_waived
 from services.tools.cluster import ClusterError, add_cluster_argument, trial_executor
+from services.tools.figures import write_trial_figures
 from services.tools.report import write_run_report
 from shared.controllers import CONTROLLERS
 from shared.pipeline.sim_executor import SimExecutor
@@ -372,8 +374,6 @@ def _mean_or_none(values: list[float | None]) -> float | None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from services.tools.figures import write_trial_figures  # matplotlib: not for `vbt --help`
-
     if args.config is not None and args.level is not None:
         print("vbt run: give --level or --config, not both (a graph file says its level)", file=sys.stderr)
         return 2
@@ -442,7 +442,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    run = sub.add_parser("run", help="follow a contour in simulation (one process, simulated time)")
+    run = add_command(sub, "run")
     run.add_argument(
         "scenario", help=f"a scenario name ({', '.join(list_scenarios())}), a scenario file or a contour CSV"
     )

@@ -24,6 +24,7 @@ import sys
 from typing import Any
 
 from services.access import with_live_credentials
+from services.commands import add_command
 from services.graph import DEFAULT_GRAPH, GraphConfig, load_graph
 from services.resume import request_resume
 from shared.access import OPERATOR_USER, STATUS_USER
@@ -176,7 +177,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    status = sub.add_parser("status", help="each service's liveliness and health on the bus")
+    status = add_command(sub, "status")
     status.add_argument("--config", default=None, help=f"the graph (default config/{DEFAULT_GRAPH.name})")
     status.add_argument("--json", action="store_true", help="print JSON")
     status.add_argument(
@@ -187,7 +188,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--port", type=int, default=None, help="the router's TCP port (as given to `vbt up --port`)"
     )
     status.set_defaults(func=cmd_status)
-    resume = sub.add_parser("resume", help="let the controller move the arm again after a safety stop")
+    resume = add_command(sub, "resume")
     resume.add_argument("--config", default=None, help=f"the graph (default config/{DEFAULT_GRAPH.name})")
     resume.add_argument("--timeout", type=float, default=2.0, help="how long to wait for the controller [s]")
     resume.add_argument(

@@ -49,19 +49,25 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import cv2
 import numpy as np
+import torch
 from tqdm import tqdm
 
+from services.commands import add_command
 from services.tools.dataset_io import DatasetReader, ground_truth_line, image_path, label_path
 from shared.perception.lines import ContourLine, score_frame, table_one
-
-if TYPE_CHECKING:
-    import torch
-
-    from shared.perception.nnalf import NnalfConfig, UNetPlusPlus  # torch: not for `vbt --help`
+from shared.perception.nnalf import (
+    NnalfConfig,
+    UNetPlusPlus,
+    line_from_probability,
+    parameter_count,
+    resize_mask,
+    resize_rgb,
+    save_segmenter,
+)
 
 STATE_FILE = "last.pt"
 BEST_FILE = "nnalf.pt"
@@ -134,7 +140,6 @@ def load_split(
     """Read a `vbt dataset make` folder (images, masks, lines) at the network's input size; the
     masks are the target's contact footprint or (``target="crest"``) the :func:`crest_band` of its
     crest."""
-    from shared.perception.nnalf import resize_mask, resize_rgb  # torch: not for `vbt --help`
 
     if target not in TARGETS:
         raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
@@ -186,7 +191,6 @@ def load_split(
 
 
 def _gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
-    import torch
     import torch.nn.functional as F  # noqa: N812 (the usual name)
 
     radius = max(1, math.ceil(2.5 * sigma))
@@ -210,7 +214,6 @@ def augment(
     ``images`` (N, 3, h, w) float in 8-bit levels, ``masks`` (N, 1, h, w) in [0, 1]; ``gen`` a
     CPU generator (the draws are made on the CPU, so a seed gives the same batch on any device).
     """
-    import torch
     import torch.nn.functional as F  # noqa: N812
 
     n = images.shape[0]
@@ -247,7 +250,6 @@ def segmentation_loss(
     outputs: torch.Tensor | Sequence[torch.Tensor], target: torch.Tensor, dice_weight: float = 1.0
 ) -> torch.Tensor:
     """BCE (logits) + soft Dice over the batch, averaged over the deep-supervision outputs."""
-    import torch
     import torch.nn.functional as F  # noqa: N812
 
     outs = [outputs] if isinstance(outputs, torch.Tensor) else list(outputs)
@@ -271,8 +273,6 @@ def lr_at(step: int, total_steps: int, base_lr: float) -> float:
 
 
 def _batch(data: SplitArrays, idx: np.ndarray, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    import torch
-
     images = torch.from_numpy(data.images[idx]).to(device).permute(0, 3, 1, 2).float()
     masks = torch.from_numpy(data.masks[idx]).to(device).unsqueeze(1).float() / 255.0
     return images.contiguous(memory_format=torch.channels_last), masks
@@ -283,7 +283,6 @@ def _batch(data: SplitArrays, idx: np.ndarray, device: torch.device) -> tuple[to
 
 def predict(model: UNetPlusPlus, data: SplitArrays, device: torch.device, batch: int = 32) -> np.ndarray:
     """Probabilities (N, h, w) float32 of a split, in eval mode."""
-    import torch
 
     was_training = model.training
     model.eval()
@@ -330,7 +329,6 @@ def evaluate(
     min_area_px: float = 150.0,
 ) -> dict[str, Any]:
     """Validation numbers of the model on a split: IoU, and Table I's numbers overall and multi-contact."""
-    from shared.perception.nnalf import line_from_probability  # torch: not for `vbt --help`
 
     prob = predict(model, data, device)
     lines = [line_from_probability(p, data.image_size, threshold, min_area_px) for p in prob]
@@ -354,8 +352,6 @@ def selection_score(metrics: dict[str, Any]) -> float:
 
 
 def _atomic_save(obj: Any, path: Path) -> None:
-    import torch
-
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(obj, tmp)
     tmp.replace(path)
@@ -365,7 +361,6 @@ def save_state(
     path: Path, model: UNetPlusPlus, optimizer: torch.optim.Optimizer, state: dict[str, Any]
 ) -> None:
     """The resumable training state (fp32 model, optimiser, epoch, best score, history, RNG)."""
-    import torch
 
     _atomic_save(
         {
@@ -382,7 +377,6 @@ def save_state(
 
 def load_state(path: Path) -> dict[str, Any]:
     """A training state written by :func:`save_state`; ValueError if there is none."""
-    import torch
 
     if not path.is_file():
         raise ValueError(f"--resume: no training state at {path}")
@@ -396,8 +390,6 @@ def load_state(path: Path) -> dict[str, Any]:
 
 
 def _device(name: str | None) -> torch.device:
-    import torch
-
     if name in (None, "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
@@ -409,7 +401,6 @@ def _device(name: str | None) -> torch.device:
 
 def _config_from_args(args: argparse.Namespace) -> NnalfConfig:
     """The architecture the options ask for; options left out (None) take NnalfConfig's defaults."""
-    from shared.perception.nnalf import NnalfConfig  # torch: not for `vbt --help`
 
     d = NnalfConfig()
     size = d.input_size if args.input_size is None else args.input_size
@@ -440,10 +431,6 @@ def _fmt_metrics(m: dict[str, Any]) -> str:
 
 def train(args: argparse.Namespace) -> dict[str, Any]:
     """Train (or resume) as the arguments say; returns the final history entry and best score."""
-    import torch
-
-    # torch: not for `vbt --help`.
-    from shared.perception.nnalf import NnalfConfig, UNetPlusPlus, parameter_count, save_segmenter
 
     device = _device(args.device)
     if device.type == "cpu" and args.threads is not None:
@@ -651,11 +638,9 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def add_commands(sub: argparse._SubParsersAction) -> None:
     """Add `train-segmenter` to the `vbt` subcommands (``args.func(args)`` runs it)."""
-    parser = sub.add_parser(
-        "train-segmenter", help="train NNaLF's UNet++ segmenter on `vbt dataset make` folders"
-    )
+    parser = add_command(sub, "train-segmenter")
     add_arguments(parser)
     parser.set_defaults(func=run)
 

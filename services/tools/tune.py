@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from services.commands import add_command
 from services.graph import load_graph
 from services.tools.cluster import ClusterError, add_cluster_argument, trial_executor
 from services.tools.run import LEVELS, run_trial, trial_graph
@@ -192,9 +193,9 @@ def _positive_int(text: str) -> int:
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
     """Register `vbt tune` on the `vbt` parser."""
-    cmd = subparsers.add_parser(
+    cmd = add_command(
+        subparsers,
         "tune",
-        help="choose a controller's gains by the comparison protocol's search",
         description=(
             "Choose a controller's gains by the comparison protocol's search (shared/sim/tuning.py) and "
             f"write them to DIR/CONTROLLER.toml (default {DEFAULT_OUT}/). The shipped gains "

@@ -323,8 +323,9 @@ ExtractorFactory = Callable[..., Extractor]
 
 
 def _nnalf(**options: object) -> Extractor:
-    """NNaLF with the shipped weights (options: see ``nnalf.make_nnalf_extractor``)."""
-    from shared.perception.nnalf import make_nnalf_extractor  # torch is imported only when asked for
+    """NNaLF with the shipped weights (options: see ``nnalf_extractor.make_nnalf_extractor``)."""
+    # The one deferred import outside the command line: torch only in a process that runs NNaLF.
+    from shared.perception.nnalf_extractor import make_nnalf_extractor
 
     return make_nnalf_extractor(**options)  # type: ignore[arg-type]
 

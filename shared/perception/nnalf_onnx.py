@@ -1,6 +1,6 @@
 """NNaLF's network on ONNX Runtime: the same segmenter interface as the torch reference.
 
-:class:`OnnxSegmenter` has :class:`~shared.perception.nnalf.Segmenter`'s ``probabilities(rgb)``,
+:class:`OnnxSegmenter` has :class:`~shared.perception.nnalf_extractor.Segmenter`'s ``probabilities(rgb)``,
 ``config`` and ``device``: the frame is area-resized to the input size exactly as for torch, the
 network (its fixed input normalisation included) runs on ONNX Runtime's CPU provider, and the
 logits become probabilities in numpy. Torch stays the reference (training, checkpoints, CUDA):
@@ -215,7 +215,7 @@ def onnx_model_path(weights: str | Path, precision: OnnxPrecision = "fp32") -> P
 
 
 class OnnxSegmenter:
-    """:class:`~shared.perception.nnalf.Segmenter`'s interface on ONNX Runtime (CPU).
+    """:class:`~shared.perception.nnalf_extractor.Segmenter`'s interface on ONNX Runtime (CPU).
 
     ``threads``: ONNX Runtime's intra-op threads for this session (None: its default, one per
     physical core), which sleep rather than spin between operators; one inter-op thread,
