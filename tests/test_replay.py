@@ -218,14 +218,16 @@ def test_replay_is_byte_identical_in_order_and_on_time(
     assert span_s == pytest.approx(FEATURE_SPAN_S, abs=0.05) and len(sent) > 500
     config = tool_graph(bus, tmp_path)
     argv = ["replay", str(feature_recording), "--config", str(config), "--robot", robot, "--allow-commands"]
+    t0 = time.monotonic()
     assert main([*argv, *args]) == 0
+    lasted = time.monotonic() - t0
     got = settle(collector, len(sent))
     check_replayed(got, sent, rate)
-    lasted = got[-1].t - got[0].t
-    # Paced: never faster than the recording (a late first message shortens the span a little);
-    # how much slower a busy machine makes it is a benchmark's figure, not this test's.
+    # Paced: the last message goes no sooner than the recording's span (at the rate) after the
+    # first, so the replay lasts at least that. Load only lengthens it (and how much is a
+    # benchmark's figure); the arrivals are not timed, since a late first one shortens their span.
     if rate is not None:
-        assert 0.75 * span_s / rate <= lasted, (lasted, span_s / rate)
+        assert lasted >= 0.99 * span_s / rate, (lasted, span_s / rate)
 
 
 def test_keys_select_by_shorthand_and_by_key_expression(
