@@ -12,7 +12,9 @@ watched over the bus; at the end:
   coming back (its restart ready) to the next non-zero applied twist (``resume_s``; the issue's
   bound is 2 s);
 - with ``resume = "on_request"``: ``moved_before_resume``, faults after which the arm moved before
-  the drill asked for a resume (it waits ``HOLD_S`` after the restart, then asks).
+  the drill asked for a resume (it waits ``HOLD_S`` after the restart, then asks);
+- ``per_kind``: per service and signal, the worst and median restart and resume times; the faults
+  one by one (``per_fault``) when there are few, else only those that went wrong.
 
 A SIGSTOPped service is found hung by the supervisor (``--hung-after``), killed and restarted.
 The logger's faults stop nothing (it is off the control path): its ``resume_s`` is 0.
@@ -53,6 +55,7 @@ RESUME_BOUND_S = 2.0  # the issue's: motion again within 2 s of ready
 HOLD_S = 3.0  # on_request: how long the drill watches for motion before it asks for a resume
 FAULT_TIMEOUT_S = 120.0  # a fault's restart and motion again, on a loaded machine
 HUNG_AFTER_S = 3.0
+PER_FAULT_SHOWN = 24  # more faults than this: only those that went wrong are listed one by one
 SIGNALS = (signal.SIGKILL, signal.SIGSTOP)
 COMMANDS_KEPT = 8192  # the latest commands (a few minutes at 50 Hz), to match the bridge's answers
 STALE_SLACK_S = 0.05  # the bridge's and the controller's clocks are one host's; a period's rounding
@@ -242,10 +245,37 @@ def run(
         "moved_before_resume": moved_early,
         "watch_errors": watch.errors,
         "why": why,
-        "per_fault": faults,
+        "per_kind": per_kind(faults),
+        # Every fault when few; else those that went wrong (the kinds' figures summarise the rest).
+        "per_fault": faults if len(faults) <= PER_FAULT_SHOWN else [f for f in faults if _went_wrong(f)],
         "passed": passed,
         **machine_info(),
     }
+
+
+def _went_wrong(fault: dict[str, Any]) -> bool:
+    return (
+        bool(fault.get("why") or fault.get("moved_before_resume"))
+        or (fault.get("resume_s") or 0.0) > RESUME_BOUND_S
+    )
+
+
+def per_kind(faults: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per service and signal: the number of faults, and the worst and median restart (fault to
+    token back) and resume (token back to motion) times [s]."""
+    kinds: dict[str, list[dict[str, Any]]] = {}
+    for fault in faults:
+        kinds.setdefault(f"{fault['service']} {fault['signal']}", []).append(fault)
+    summary: dict[str, dict[str, Any]] = {}
+    for kind, group in kinds.items():
+        entry: dict[str, Any] = {"faults": len(group)}
+        for figure in ("restart_s", "resume_s", "moved_after_resume_s"):
+            values = sorted(f[figure] for f in group if f.get(figure) is not None)
+            if values:
+                entry[f"{figure}_max"] = values[-1]
+                entry[f"{figure}_median"] = values[len(values) // 2]
+        summary[kind] = entry
+    return summary
 
 
 def _resume(session: Any, robot: str, request: Any, timeout_s: float) -> dict[str, Any]:
