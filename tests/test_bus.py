@@ -717,6 +717,28 @@ def test_requests_are_answered_by_the_node(bus: BusConfig, tool: zenoh.Session, 
     assert query_health(tool, robot, "ctl", timeout_s=0.3) is None
 
 
+def test_a_service_too_slow_to_answer_is_no_answer_not_an_error(tool: zenoh.Session, robot: str) -> None:
+    """Zenoh answers a query whose queryable is late with an error reply ("Timeout"): the health
+    query says nothing answered (None) and a request times out, as when no service is there."""
+    release = threading.Event()
+
+    def late(query: zenoh.Query) -> None:
+        release.wait(5.0)
+
+    slow = [
+        tool.declare_queryable(key, late)
+        for key in (health_key(robot, "slow"), request_key(robot, "slow", "resume"))
+    ]
+    try:
+        assert query_health(tool, robot, "slow", timeout_s=0.3) is None
+        with pytest.raises(TimeoutError):
+            request(tool, robot, "slow", "resume", timeout_s=0.3)
+    finally:
+        release.set()
+        for queryable in slow:
+            queryable.undeclare()
+
+
 def test_subscribe_robot_sees_every_stream(bus: BusConfig, tool: zenoh.Session, robot: str) -> None:
     seen: list[RawSample] = []
 

@@ -292,13 +292,14 @@ def long_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LongRun]:
                 answers: list[dict[str, Any]] = []
 
                 def recorded_all() -> bool:
-                    answer = query_health(tool, robot, "logger", timeout_s=1.0)
+                    answer = query_health(tool, robot, "logger", timeout_s=2.0)
                     answers.append({} if answer is None else dict(answer.details))
                     return answers[-1].get("messages") == total
 
-                wait_until(recorded_all, 10.0, 0.2)
+                # Generous: beside busy processes the logger may still be writing, or answer late.
+                wait_until(recorded_all, 60.0, 0.2)
                 proc.send_signal(signal.SIGTERM)
-                returncode = proc.wait(10)
+                returncode = proc.wait(30)
     files = sorted((tmp / "rec").glob("*.mcap"), key=lambda p: int(p.stem.rsplit("-", 1)[1]))
     print(f"\nlogger CPU at 15 Hz frames + 2 x 50 Hz: {cpu_share:.1%} of a core")
     yield LongRun(robot, files, feeds, answers[-1], returncode, cpu_share)

@@ -11,12 +11,19 @@ from shared.bus.keys import HEALTH, health_key, request_key, robot_pattern
 from shared.bus.session import BusError
 from shared.messages import Health, MessageError, decode
 
+# The error reply Zenoh itself gives a query that a queryable matched but did not answer in time
+# (a service's own error replies are msgpack maps): no answer, as when none matched.
+ZENOH_TIMEOUT = b"Timeout"
+
 
 def _first_reply(
     session: zenoh.Session, key: str, timeout_s: float
 ) -> zenoh.Sample | zenoh.ReplyError | None:
     for reply in session.get(key, timeout=timeout_s):
-        return reply.ok if reply.ok is not None else reply.err
+        if reply.ok is not None:
+            return reply.ok
+        if reply.err.payload.to_bytes() != ZENOH_TIMEOUT:
+            return reply.err
     return None
 
 
