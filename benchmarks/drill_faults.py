@@ -58,6 +58,7 @@ HUNG_AFTER_S = 3.0
 PER_FAULT_SHOWN = 24  # more faults than this: only those that went wrong are listed one by one
 SIGNALS = (signal.SIGKILL, signal.SIGSTOP)
 COMMANDS_KEPT = 8192  # the latest commands (a few minutes at 50 Hz), to match the bridge's answers
+INCARNATIONS_KEPT = 4  # commands kept per number: the latest controllers' (restarts count from 0)
 STALE_SLACK_S = 0.05  # the bridge's and the controller's clocks are one host's; a period's rounding
 
 
@@ -68,10 +69,11 @@ class Watch:
     bounds: Any
     max_age_ns: int
     cond: threading.Condition = field(default_factory=threading.Condition)
-    # seq -> TwistCommand, oldest first: a restarted controller counts from 0 again, and its
-    # command replaces the old one of the same number.
-    commands: dict[int, Any] = field(default_factory=dict)
-    unresolved: list[int] = field(default_factory=list)  # motion whose command had not arrived yet
+    # seq -> the TwistCommands of that number, oldest first: a restarted controller counts from 0
+    # again, so one number may be several controllers' (told apart by their stamps).
+    commands: dict[int, list[Any]] = field(default_factory=dict)
+    # (command seq, applied stamp) of motion whose command had not arrived yet
+    unresolved: list[tuple[int, int]] = field(default_factory=list)
     last_motion_ns: int = 0  # receive time of the latest non-zero applied twist
     applied: int = 0
     out_of_bounds: list[str] = field(default_factory=list)
@@ -84,8 +86,8 @@ class Watch:
             if stream == "twist":
                 command = decode(TwistCommand, sample.payload)
                 with self.cond:
-                    self.commands.pop(command.header.seq, None)
-                    self.commands[command.header.seq] = command
+                    same = self.commands.pop(command.header.seq, [])  # re-inserted: newest last
+                    self.commands[command.header.seq] = [*same[-(INCARNATIONS_KEPT - 1) :], command]
                     while len(self.commands) > COMMANDS_KEPT:
                         del self.commands[next(iter(self.commands))]
                 return
@@ -99,36 +101,39 @@ class Watch:
                 if any(twist):
                     if applied.command_seq is None:
                         self.stale_motion.append("motion answering no command")
-                    elif applied.command_seq in self.commands and (
-                        # not an earlier controller's command of the same number
-                        0
-                        <= applied.header.stamp_ns - self.commands[applied.command_seq].header.stamp_ns
-                        < 10**9
-                    ):
-                        self._check(applied.command_seq)
+                    elif (command := self._command(applied.command_seq, applied.header.stamp_ns)) is not None:
+                        self._check(command)
                     else:  # the command's sample may come after the bridge's answer to it
-                        self.unresolved.append(applied.command_seq)
+                        self.unresolved.append((applied.command_seq, applied.header.stamp_ns))
                     self.last_motion_ns = sample.received_ns
                     self.cond.notify_all()
         except Exception:  # on a Zenoh thread: counted, never raised
             with self.cond:
                 self.errors += 1
 
-    def _check(self, seq: int) -> None:
-        """The measurement's age when the controller built command ``seq`` on it (the bridge
-        applies it within its deadman, or not at all)."""
-        command = self.commands[seq]
+    def _command(self, seq: int, applied_ns: int) -> Any:
+        """The command numbered ``seq`` that a twist applied at ``applied_ns`` answers: the latest
+        of that number stamped in the second before (not another controller's of that number)."""
+        for command in reversed(self.commands.get(seq, [])):
+            if 0 <= applied_ns - command.header.stamp_ns < 10**9:
+                return command
+        return None
+
+    def _check(self, command: Any) -> None:
+        """The measurement's age when the controller built ``command`` on it (the bridge applies
+        it within its deadman, or not at all)."""
         stamp, built = command.measurement_stamp_ns, command.header.stamp_ns
         if stamp is None or built - stamp > self.max_age_ns:
             age = None if stamp is None else (built - stamp) / 1e9
-            self.stale_motion.append(f"seq {seq}: built on a measurement of age {age} s")
+            self.stale_motion.append(f"seq {command.header.seq}: built on a measurement of age {age} s")
 
     def finish(self) -> None:
         """Check the motion whose command came late; one never seen counts as stale."""
         with self.cond:
-            for seq in self.unresolved:
-                if seq in self.commands:
-                    self._check(seq)
+            for seq, applied_ns in self.unresolved:
+                command = self._command(seq, applied_ns)
+                if command is not None:
+                    self._check(command)
                 else:
                     self.stale_motion.append(f"seq {seq}: no such command seen")
             self.unresolved.clear()
