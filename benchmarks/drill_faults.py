@@ -49,6 +49,7 @@ from services.tools.provenance import machine_info
 from shared.access import OPERATOR_USER
 from shared.bus import AliveWatcher, open_session, request, subscribe_robot
 from shared.messages import AppliedTwist, TwistCommand, decode
+from shared.pipeline.node import FUTURE_TOLERANCE_NS
 
 LONG_REPEATS, SHORT_REPEATS = 20, 1
 RESUME_BOUND_S = 2.0  # the issue's: motion again within 2 s of ready
@@ -113,9 +114,11 @@ class Watch:
 
     def _command(self, seq: int, applied_ns: int) -> Any:
         """The command numbered ``seq`` that a twist applied at ``applied_ns`` answers: the latest
-        of that number stamped in the second before (not another controller's of that number)."""
+        of that number stamped in the second before (not another controller's of that number), or
+        up to the bridge's tolerance after (each process's clock is the wall clock read at its
+        start, advanced by the monotonic clock: two of them may differ by a few milliseconds)."""
         for command in reversed(self.commands.get(seq, [])):
-            if 0 <= applied_ns - command.header.stamp_ns < 10**9:
+            if -FUTURE_TOLERANCE_NS <= applied_ns - command.header.stamp_ns < 10**9:
                 return command
         return None
 
@@ -135,7 +138,9 @@ class Watch:
                 if command is not None:
                     self._check(command)
                 else:
-                    self.stale_motion.append(f"seq {seq}: no such command seen")
+                    offsets = [(c.header.stamp_ns - applied_ns) / 1e9 for c in self.commands.get(seq, [])]
+                    seen = ", ".join(f"{o:+.3f}" for o in offsets) or "none"
+                    self.stale_motion.append(f"seq {seq}: no such command seen (that number's at {seen} s)")
             self.unresolved.clear()
 
     def wait_motion_after(self, t_ns: int, timeout_s: float) -> int | None:
