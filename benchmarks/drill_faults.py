@@ -91,6 +91,7 @@ class Watch:
                     self.commands[command.header.seq] = [*same[-(INCARNATIONS_KEPT - 1) :], command]
                     while len(self.commands) > COMMANDS_KEPT:
                         del self.commands[next(iter(self.commands))]
+                    self._resolve(command.header.seq)  # motion that came before this command
                 return
             applied = decode(AppliedTwist, sample.payload)
             twist = [float(v) for v in applied.twist]
@@ -129,6 +130,18 @@ class Watch:
         if stamp is None or built - stamp > self.max_age_ns:
             age = None if stamp is None else (built - stamp) / 1e9
             self.stale_motion.append(f"seq {command.header.seq}: built on a measurement of age {age} s")
+
+    def _resolve(self, seq: int) -> None:
+        """Check the waiting motion of number ``seq`` whose command has now come (at once: later
+        controllers' commands of that number would push it out)."""
+        waiting = []
+        for number, applied_ns in self.unresolved:
+            command = self._command(number, applied_ns) if number == seq else None
+            if command is None:
+                waiting.append((number, applied_ns))
+            else:
+                self._check(command)
+        self.unresolved = waiting
 
     def finish(self) -> None:
         """Check the motion whose command came late; one never seen counts as stale."""

@@ -67,7 +67,8 @@ def test_the_watch_matches_motion_to_its_own_controllers_command_of_that_number(
     watch.on_sample(applied(5, t + 30 * NS + NS // 50))
     watch.on_sample(applied(6, t + 31 * NS))  # its command comes after the answer
     watch.on_sample(command(6, t + 31 * NS - NS // 50, 0.05))
-    watch.on_sample(command(6, t + 60 * NS, 1.6))  # a later controller's number 6, while stopped
+    for k in range(1, 6):  # later controllers' number 6, built while stopped: more than are kept
+        watch.on_sample(command(6, t + (31 + 50 * k) * NS, 1.6))
     watch.on_sample(command(8, t + 31 * NS + NS // 100, 0.05))  # the controller's clock 10 ms ahead
     watch.on_sample(applied(8, t + 31 * NS))
     watch.on_sample(applied(7, t + 32 * NS))  # no command 7 ever
