@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from services.cli import main
+from services.tools import cluster
 from services.tools.generalization import Job, aggregate, contour_set, run_jobs
 from services.tools.run import run_trials
 from tests.helpers import load_benchmark
@@ -102,8 +103,12 @@ def test_trials_on_a_dask_cluster_are_the_local_run(tmp_path: Path) -> None:
             np.testing.assert_array_equal(a.series[key], b.series[key])
 
 
-def test_no_scheduler_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_no_scheduler_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     pytest.importorskip("distributed")
+    # Nothing listens on port 9: the refusal is immediate, and Dask retries it until its timeout.
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 1.0)
     code = main(
         ["run", "straight-edge", "--trials", "2", "--cluster", "tcp://127.0.0.1:9", "--out", str(tmp_path)]
     )

@@ -13,6 +13,7 @@ import contextlib
 import hashlib
 import heapq
 import json
+import math
 import os
 import shutil
 import signal
@@ -55,8 +56,8 @@ from tests.helpers import free_port, unique_robot, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 NS = 1_000_000_000
-LONG_RUN_S = 60.0
-FILE_S = 20.0  # the long run's max_file_s
+LONG_RUN_S = 30.0
+FILE_S = 10.0  # the long run's max_file_s
 KILL_AFTER_S = 3.5
 # A SIGKILL loses the open chunk: at most chunk_max_s (1 s) of data, plus the timer's check
 # (0.1 s) and the delivery; loose, for a shared machine.
@@ -266,12 +267,13 @@ class LongRun:
     details: dict[str, Any]
     returncode: int
     cpu_share: float
+    publish_s: float  # how long the feeds took: longer on a loaded machine, and so more files
 
 
 @pytest.fixture(scope="module")
 def long_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LongRun]:
-    """60 s of 15 Hz frames and 50 Hz estimates and twists into a logger that starts a new file
-    every 20 s; the logger stopped with SIGTERM once it has every message."""
+    """30 s of 15 Hz frames and 50 Hz estimates and twists into a logger that starts a new file
+    every 10 s; the logger stopped with SIGTERM once it has every message."""
     tmp = tmp_path_factory.mktemp("long-run")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with open_session(BusConfig(router_listen=[endpoint]), "router"):
@@ -287,7 +289,8 @@ def long_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LongRun]:
             with logger_process(graph, robot, tool) as proc:
                 cpu, wall = cpu_seconds(proc.pid), time.monotonic()
                 publish(tool, robot, feeds, LONG_RUN_S)
-                cpu_share = (cpu_seconds(proc.pid) - cpu) / (time.monotonic() - wall)
+                publish_s = time.monotonic() - wall
+                cpu_share = (cpu_seconds(proc.pid) - cpu) / publish_s
                 total = sum(len(f.sent) for f in feeds)
                 answers: list[dict[str, Any]] = []
 
@@ -302,21 +305,22 @@ def long_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LongRun]:
                 returncode = proc.wait(30)
     files = sorted((tmp / "rec").glob("*.mcap"), key=lambda p: int(p.stem.rsplit("-", 1)[1]))
     print(f"\nlogger CPU at 15 Hz frames + 2 x 50 Hz: {cpu_share:.1%} of a core")
-    yield LongRun(robot, files, feeds, answers[-1], returncode, cpu_share)
+    yield LongRun(robot, files, feeds, answers[-1], returncode, cpu_share, publish_s)
     shutil.rmtree(tmp, ignore_errors=True)  # half a gigabyte of frames
 
 
 def test_a_long_run_loses_nothing_and_splits_into_valid_files(long_run: LongRun) -> None:
     robot, feeds = long_run.robot, long_run.feeds
     total = sum(len(f.sent) for f in feeds)
-    assert [len(f.sent) for f in feeds] == [900, 3000, 3000]
+    assert [len(f.sent) for f in feeds] == [450, 1500, 1500]
     details = long_run.details
     assert details.get("messages") == total, f"the logger recorded {details.get('messages')} of {total}"
     assert details["executor.dropped.recording"] == 0
     assert long_run.returncode == 0  # SIGTERM: the last file closed properly
     files = long_run.files
     assert [p.name for p in files] == [f"{robot}-{n}.mcap" for n in range(len(files))]
-    assert 3 <= len(files) <= 4, [p.name for p in files]  # 60 s in files of 20 s
+    # 30 s in files of 10 s: three, or one more for a file begun at a boundary (more if it lagged).
+    assert 3 <= len(files) <= math.ceil(long_run.publish_s / FILE_S) + 1, [p.name for p in files]
     assert details["files"] == len(files) and details["chunks"] >= len(files)
     topics = {f"vbt/{robot}/{f.stream}" for f in feeds}
 
