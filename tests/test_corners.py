@@ -147,6 +147,48 @@ def test_a_rendered_frame_gives_the_corner_and_the_edge(
     assert xi[1] == pytest.approx(truth.xi[1], abs=0.05)
 
 
+# A sharp corner whose two edges leave the image on one side once the sensor is on its vertex:
+# a 132-degree left turn (a thin triangle's), 2 cm of edge before and after.
+SHARP_V = """name = "sharp-v"
+description = "2 cm of edge, a 132 degree left turn, 2 cm more (tests/test_corners.py)"
+vmax_mps = 0.005
+max_duration_s = 20.0
+
+[object]
+kind = "polyline"
+points_m = [[0.013383, 0.014863], [0.0, 0.0], [0.02, 0.0]]
+"""
+
+
+@pytest.mark.parametrize("past_m", [0.0, 0.003, 0.006])
+def test_on_and_past_a_sharp_vertex_the_frame_gives_the_outgoing_edge(
+    tmp_path: Path, model: TactileModel, past_m: float
+) -> None:
+    """A trial may start on a corner, and the sensor leaves every corner it turned at from its
+    vertex: the V opens ahead, its vertex at one end of the crest (found all the same), and a
+    column ahead of the vertex crosses both edges, where the touch world keeps to the outgoing
+    one (the edge the sensor is on), not the chord across to the incoming one."""
+    path = tmp_path / "sharp-v.toml"
+    path.write_text(SHARP_V)
+    world = TouchWorld(load_scenario(str(path)).build_object(), model)
+    T = world.sensor_pose_for_features(0.02 + past_m, np.array([0.0, 0.0, 0.0, 0.020]))
+    truth = world.sense(T)
+    frame = WorldRenderer(
+        world, TactileRenderer(model.intrinsics, rng=np.random.default_rng(3), model=model)
+    ).render(T)
+    corner = find_corner(frame.depth, model)
+    assert corner is not None and truth.corner is not None
+    np.testing.assert_allclose(corner.vertex_px, truth.corner.uv_px, atol=3.0)
+    assert corner.turn_rad == pytest.approx(truth.corner.turn_rad, abs=0.05)
+    assert corner.heading_rad == pytest.approx(truth.corner.heading_rad, abs=0.05)
+    found = corner_to_features(corner, frame.depth, model)
+    assert found is not None
+    s1, s2, xi, extrapolated = found
+    assert extrapolated == truth.extrapolated
+    assert abs(s1[1] - truth.s1[1]) < 4.0 and abs(s2[1] - truth.s2[1]) < 4.0
+    assert xi[0] == pytest.approx(truth.xi[0], abs=3e-4) and xi[1] == pytest.approx(truth.xi[1], abs=0.05)
+
+
 @pytest.mark.parametrize("name", ["straight-edge", "s-shape"])
 def test_a_straight_edge_or_a_curve_shows_no_corner(model: TactileModel, name: str) -> None:
     # The s-shape's 3 cm radius turns 0.6 rad across the image: split in two it looks like a corner

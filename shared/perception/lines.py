@@ -459,13 +459,44 @@ class ImageCorner:
         return np.array([*self.vertex_px, self.depth_m, self.turn_rad, self.heading_rad])
 
 
+def _corner_arms(
+    pts: np.ndarray, a: np.ndarray, c: np.ndarray, b: np.ndarray
+) -> list[tuple[ContourLine, np.ndarray]] | None:
+    """The two arms (a line, its far end) of the crest pixels ``pts`` split at ``c`` between the
+    ends ``a`` and ``b``, each pixel to the nearer of the segments a-c and c-b; None when an arm
+    shows too little of itself or is not straight (a curve split in two bows off its lines)."""
+
+    def seg_distance(p: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
+        d = s1 - s0
+        t = np.clip(((p - s0) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
+        return np.linalg.norm(p - (s0 + t[:, None] * d), axis=1)
+
+    to_a, to_b = seg_distance(pts, a, c), seg_distance(pts, c, b)
+    near_vertex = np.linalg.norm(pts - c, axis=1) < 6.0  # the gel rounds the vertex: fit the arms
+    arms = []
+    for mine, other, end in ((to_a, to_b, a), (to_b, to_a, b)):
+        arm = pts[(mine <= other) & ~near_vertex]
+        if len(arm) < CORNER_MIN_ARM_PX:
+            return None
+        try:
+            line = fit_line_weighted(arm)
+        except ValueError:
+            return None
+        if line.length_px < CORNER_MIN_ARM_PX or float(np.median(line.distance_px(arm))) > CORNER_MAX_BOW_PX:
+            return None
+        arms.append((line, end))
+    return arms
+
+
 def find_corner(depth_m: np.ndarray, model: TactileModel) -> ImageCorner | None:
     """The contour's corner in a depth map [m], or None without one.
 
     The crest pixels (:func:`crest_pixels`) are split at the one farthest from the chord between
     their two ends (one step of Douglas-Peucker); each part gets a total-least-squares line, and
     their intersection is the vertex; each arm must be straight (a curve split in two is no
-    corner). The outgoing edge is the one pointing more along +u (ahead),
+    corner). Where that split gives no straight arms, the crest may be a V whose vertex is one of
+    those ends (both edges leave the image on one side): each end is tried as the vertex. The
+    outgoing edge is the one pointing more along +u (ahead),
     the touch world's rule; the turn is from the incoming edge's direction of travel to it. None
     when the crest barely leaves its chord, an edge shows too little of itself, the turn is below
     ``CORNER_MIN_TURN_RAD``, or the vertex falls outside the image.
@@ -488,29 +519,16 @@ def find_corner(depth_m: np.ndarray, model: TactileModel) -> ImageCorner | None:
     if offset.max() < CORNER_MIN_OFFSET_PX:
         return None
     c = pts[int(np.argmax(offset))]
-
-    def seg_distance(p: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
-        d = s1 - s0
-        t = np.clip(((p - s0) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
-        return np.linalg.norm(p - (s0 + t[:, None] * d), axis=1)
-
-    to_a, to_b = seg_distance(pts, a, c), seg_distance(pts, c, b)
-    near_vertex = np.linalg.norm(pts - c, axis=1) < 6.0  # the gel rounds the vertex: fit the arms
-    arms = []
-    for mine, other, end in ((to_a, to_b, a), (to_b, to_a, b)):
-        arm = pts[(mine <= other) & ~near_vertex]
-        if len(arm) < CORNER_MIN_ARM_PX:
-            return None
-        try:
-            line = fit_line_weighted(arm)
-        except ValueError:
-            return None
-        if line.length_px < CORNER_MIN_ARM_PX:
-            return None
-        # A corner's arms are straight; a curve split in two is not (its halves bow off their lines).
-        if float(np.median(line.distance_px(arm))) > CORNER_MAX_BOW_PX:
-            return None
-        arms.append((line, end))
+    # Usually the crest's two ends are a and b and the vertex is c. Where both edges leave the
+    # image on one side (a corner the sensor sits on, its edges ahead), the vertex is itself the
+    # end farthest from the other, and the true ends are the other two: each of the three is
+    # tried as the vertex, the usual split first, the first with two straight arms kept.
+    for first, vertex_guess, last in ((a, c, b), (a, b, c), (c, a, b)):
+        arms = _corner_arms(pts, first, vertex_guess, last)
+        if arms is not None:
+            break
+    else:
+        return None
     (l1, e1), (l2, e2) = arms
     d1, d2 = l1.direction, l2.direction
     det = float(d2[0] * d1[1] - d1[0] * d2[1])
@@ -540,7 +558,9 @@ def corner_to_features(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool] | None:
     """(s1, s2, xi, extrapolated) at a corner, as the touch world defines them there.
 
-    Each column's point is its crossing with an edge (a ray from the vertex); a column that
+    Each column's point is its crossing with an edge (a ray from the vertex): the incoming edge
+    for a column behind the vertex, the outgoing one for a column ahead of it, where the column
+    crosses both (the touch world keeps to the edge the sensor is on); a column that
     crosses neither gets the other point's edge extended past the vertex, its depth extrapolated
     linearly from that point's and the vertex's; when neither column crosses one, both get the
     outgoing edge's line at the vertex's depth. An extended edge's row may lie outside the image.
@@ -549,10 +569,12 @@ def corner_to_features(
     k = model.intrinsics
     V = corner.vertex_px
     found: list[tuple[np.ndarray | None, int]] = []
-    for column, u in enumerate(k.columns):
+    for u in k.columns:
         best = None
-        # Behind the centre the incoming edge first, ahead the outgoing one.
-        for which in (0, 1) if column == 0 else (1, 0):
+        # A column the vertex is ahead of lies on the incoming edge's side, one it is behind on
+        # the outgoing edge's: that edge first (both cross it where the edges open away from the
+        # column: past a sharp corner's vertex, or short of one that turns back).
+        for which in (0, 1) if V[0] >= u else (1, 0):
             ray = corner.rays[which]
             if abs(ray[0]) < 1e-9 or (u - V[0]) / ray[0] <= 0.0:
                 continue
