@@ -29,6 +29,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -299,8 +300,11 @@ class BusWatch:
         self.report: TrialReport | None = None
         self.status: RefereeStatus | None = None
         self.run_start_ns: int | None = None
+        # Without a referee (a real robot's graph) times count from when the watch began.
+        self.watch_start_ns = time.time_ns()
         self.latencies_ms: list[float] = []
-        self.stops: list[dict[str, Any]] = []
+        self.stops: list[dict[str, Any]] = []  # the first MAX_SUMMARY_STOPS; all are counted
+        self.stop_count = 0
         self.safety: SafetyStatus | None = None
         self._newest_measurement_ns: int | None = None
         self.rejected = 0
@@ -346,7 +350,9 @@ class BusWatch:
                 if message.mode is SafetyMode.STOPPED and (
                     previous is None or previous.mode is not SafetyMode.STOPPED
                 ):
-                    self.stops.append({"t": self._t(message.since_ns), "reason": message.reason.value})
+                    self.stop_count += 1
+                    if len(self.stops) < MAX_SUMMARY_STOPS:
+                        self.stops.append({"t": self._t(message.since_ns), "reason": message.reason.value})
             elif isinstance(message, RefereeStatus):
                 if self.run_start_ns is None:
                     self.run_start_ns = message.header.stamp_ns - round(message.t_s * 1e9)
@@ -362,11 +368,13 @@ class BusWatch:
         if len(self.errors) < MAX_SUMMARY_ERRORS:
             self.errors.append(text[:300])
 
-    def _t(self, stamp_ns: int) -> float | None:
-        return None if self.run_start_ns is None else round((stamp_ns - self.run_start_ns) / 1e9, 3)
+    def _t(self, stamp_ns: int) -> float:
+        start = self.watch_start_ns if self.run_start_ns is None else self.run_start_ns
+        return round((stamp_ns - start) / 1e9, 3)
 
 
 MAX_SUMMARY_ERRORS = 32
+MAX_SUMMARY_STOPS = 256
 REPORT_RMSE = ("r", "beta", "alpha", "delta")
 
 
@@ -658,6 +666,7 @@ class Supervisor:
             report = self.watch.report
             latencies = list(self.watch.latencies_ms)
             stops = list(self.watch.stops)
+            stop_count = self.watch.stop_count
             errors = list(self.watch.errors)
         trials = []
         if report is not None:
@@ -687,6 +696,7 @@ class Supervisor:
             "services": services,
             "latency_ms": {"capture_to_twist": percentiles(latencies)},
             "safety_stops": stops,
+            "safety_stop_count": stop_count,
             "unsafe_override": unsafe_waived(graph),  # the sane limits the graph waived
             "errors": errors,
             "recording": sorted(str(p) for p in self.out.glob("*.mcap")),
@@ -704,8 +714,11 @@ class Supervisor:
         restarts = {n: s["restarts"] for n, s in summary["services"].items() if s["restarts"]}
         if restarts:
             _log(f"restarts: {restarts}")
-        if summary["safety_stops"]:
-            _log(f"safety stops: {summary['safety_stops']}")
+        if summary["safety_stop_count"]:
+            reasons = Counter(s["reason"] for s in summary["safety_stops"])
+            shown = ", ".join(f"{reason} {n}" for reason, n in reasons.most_common())
+            more = summary["safety_stop_count"] - len(summary["safety_stops"])
+            _log(f"safety stops: {summary['safety_stop_count']} ({shown}{f', {more} more' if more else ''})")
         _log(f"summary in {self.out / 'summary.json'}; recording {', '.join(summary['recording']) or 'none'}")
 
 

@@ -20,7 +20,7 @@ import zenoh
 
 from services.graph import FEATURE_GRAPH, GraphConfig, build_node, load_graph
 from services.resume import request_resume
-from services.supervisor import BusWatch
+from services.supervisor import MAX_SUMMARY_STOPS, BusWatch
 from shared.bus import (
     RawSample,
     data_key,
@@ -44,7 +44,7 @@ from shared.messages import (
 )
 from shared.pipeline.config import BusConfig
 from shared.pipeline.node import NS
-from shared.safety import SafetyMode
+from shared.safety import SafetyMode, StopReason
 from shared.sim.stand_ins import FORWARD as CREEP
 from shared.sim.stand_ins import StandInController
 from tests.helpers import Impersonation, running, wait_until
@@ -308,3 +308,30 @@ def test_the_supervisor_takes_the_first_valid_report_of_the_referee_only() -> No
     assert watch.report is not None and watch.report.metrics["completion"] == 0.4
     text = "\n".join(watch.errors)
     assert "sender" in text and "invalid_report" in text and "a second report" in text
+
+
+def test_the_supervisor_times_every_stop_without_a_referee_and_keeps_a_bounded_list() -> None:
+    """A real robot's graph has no referee: each stop is timed from when the watch began, and a
+    run that stops and resumes for hours keeps the first stops listed and counts them all."""
+    watch = BusWatch()
+
+    class Sessions:
+        def sessions(self, service: str) -> dict[str, int]:
+            return {"controller-zid": 3} if service == "controller" else {}
+
+    watch.sessions = Sessions()  # type: ignore[assignment]
+    n = MAX_SUMMARY_STOPS + 50
+    for seq in range(2 * n):
+        now = time.time_ns()
+        stopped = seq % 2 == 0
+        status = SafetyStatus(
+            header=Header(stamp_ns=now, seq=seq, sender="controller-zid", epoch=3),
+            mode=SafetyMode.STOPPED if stopped else SafetyMode.RUNNING,
+            reason=StopReason.NO_CONTACT if stopped else None,
+            since_ns=now,
+        )
+        watch.on_sample(RawSample("vbt/r/controller/safety", encode(status), now))
+    assert watch.stop_count == n and len(watch.stops) == MAX_SUMMARY_STOPS
+    times = [s["t"] for s in watch.stops]
+    assert all(t is not None and t >= 0.0 for t in times) and times == sorted(times)
+    assert {s["reason"] for s in watch.stops} == {StopReason.NO_CONTACT.value}
