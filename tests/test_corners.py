@@ -17,6 +17,7 @@ from shared.controllers import CONTROLLERS, make_controller
 from shared.controllers.corner import (
     CornerConfig,
     CornerObservation,
+    CornerTracker,
     TrackedCorner,
     chord_features,
     chord_guidance,
@@ -370,3 +371,33 @@ def test_the_hexagon_corner_at_1_cm_per_s_within_the_papers_beta_rmse(tmp_path: 
         rmse[gentle] = result.metrics.rmse
     assert rmse[True]["beta"] < 0.035 and rmse[True]["r"] < 0.3e-3
     assert rmse[False]["beta"] > 0.046
+
+
+def test_a_corner_turning_by_about_the_threshold_keeps_its_class() -> None:
+    """Its turn measured a little above and below min_turn_rad by turns (a 71.5-degree corner
+    against 1.25 rad), a corner is stopped at, or passed, throughout, by the class it was first
+    seen with; its averaged turn far enough past the threshold the other way changes the class."""
+    cc = CornerConfig()
+    threshold = cc.min_turn_rad
+
+    def tracker() -> CornerTracker:
+        return CornerTracker(300.0, 160.0, 120.0, 1.0, cc.observation_gain, threshold, cc.hysteresis_rad)
+
+    def classes(turns: list[float]) -> list[bool | None]:
+        corners = tracker()
+        seen = []
+        for i, turn in enumerate(turns):
+            observation = CornerObservation(np.array([200.0, 120.0, 0.02, turn, 0.5]), capture_t=0.02 * i)
+            tracked = corners.update(0.02 * i, observation, np.zeros(6))
+            assert tracked is not None
+            seen.append(tracked.sharp)
+        return seen
+
+    flicker = [threshold + 0.015 * (-1) ** i for i in range(40)]  # above, below, above, ...
+    assert classes(flicker) == [True] * 40
+    assert classes([threshold - 0.015 * (-1) ** i for i in range(40)]) == [False] * 40
+    # Seen sharp at first (at the image's border, say), then steadily 0.2 rad less: gentle.
+    assert classes([threshold + 0.02] + [threshold - 0.2] * 20)[-1] is False
+    assert classes([threshold - 0.02] + [threshold + 0.2] * 20)[-1] is True
+    with pytest.raises(ValueError, match="hysteresis_rad"):
+        CornerConfig(hysteresis_rad=1.0)

@@ -223,6 +223,11 @@ def weighted_pseudo_inverse(
     return D @ np.linalg.pinv(F @ J @ D, rcond=rcond) @ F
 
 
+def _is_sharp(corner: TrackedCorner, config: CornerConfig) -> bool:
+    """A corner to stop and turn at: its tracker's class, else by its turn."""
+    return corner.sharp if corner.sharp is not None else abs(corner.turn) >= config.min_turn_rad
+
+
 def _usable_corner(corner: object) -> CornerObservation | None:
     """The corner observation if its numbers are usable (never raises: step does not)."""
     if not isinstance(corner, CornerObservation):
@@ -284,7 +289,9 @@ class Controller(abc.ABC):
         self._last_t: float | None = None
         k = model.intrinsics
         cc = self.config.corners
-        self._corners = CornerTracker(k.f, k.cx, k.cy, cc.max_age_s, cc.observation_gain, cc.min_turn_rad)
+        self._corners = CornerTracker(
+            k.f, k.cx, k.cy, cc.max_age_s, cc.observation_gain, cc.min_turn_rad, cc.hysteresis_rad
+        )
         self.turning = False  # turning in place at a corner's vertex
         self.corner_in_view = False  # the last step tracked a corner (the latency governor asks)
 
@@ -373,7 +380,7 @@ class Controller(abc.ABC):
                 return self._finish(np.zeros(N_INPUTS), ControlStatus.OK, start, 0.0, None)
             sharp = (
                 tracked is not None
-                and abs(tracked.turn) >= cc.min_turn_rad
+                and _is_sharp(tracked, cc)
                 and abs(tracked.heading) >= cc.turned_rad
                 and not tracked.done
             )
@@ -394,7 +401,8 @@ class Controller(abc.ABC):
                 cc.gentle
                 and tracked is not None
                 and not self.turning
-                and cc.gentle_min_turn_rad <= abs(tracked.turn) < cc.min_turn_rad
+                and not _is_sharp(tracked, cc)
+                and abs(tracked.turn) >= cc.gentle_min_turn_rad
             ):
                 state, curvature, v_xd = self._gentle_corner(tracked, state, curvature, v_xd)
         try:

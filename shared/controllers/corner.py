@@ -85,6 +85,10 @@ class CornerConfig:
     # Each observation of the same gentle corner is blended into the tracked one with this weight
     # (the vertex is fixed on the object, its turn too: averaging lowers a frame's noise).
     observation_gain: float = 0.4
+    # A corner keeps the class (sharp or gentle) it was first seen with until its averaged turn
+    # is this far past min_turn_rad the other way: a corner turning by about min_turn_rad, seen a
+    # little more and a little less from frame to frame, would be stopped at and passed by turns.
+    hysteresis_rad: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("enabled", "gentle"):
@@ -107,12 +111,18 @@ class CornerConfig:
             "lookahead_s",
             "chord_rate",
             "observation_gain",
+            "hysteresis_rad",
         ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"corner {name} must be positive, got {value!r}")
         if self.observation_gain > 1.0:
             raise ValueError(f"corner observation_gain must be in (0, 1], got {self.observation_gain!r}")
+        room = min(self.min_turn_rad - self.gentle_min_turn_rad, math.pi - self.min_turn_rad)
+        if self.hysteresis_rad >= room:
+            raise ValueError(
+                f"corner hysteresis_rad {self.hysteresis_rad} must leave room on both sides of min_turn_rad"
+            )
         if not self.exit_rad < self.turned_rad < self.min_turn_rad < math.pi:
             raise ValueError(
                 f"corner exit_rad {self.exit_rad} < turned_rad {self.turned_rad} < min_turn_rad"
@@ -132,7 +142,8 @@ class CornerObservation:
 @dataclass(frozen=True)
 class TrackedCorner:
     """The corner now, in C: the vertex (X, Y, Z) [m], the turn and the outgoing heading [rad];
-    ``done`` once the sensor has turned at it."""
+    ``done`` once the sensor has turned at it; ``sharp``: it is one to stop and turn at (its
+    class, kept with hysteresis; by the turn alone where no tracker gave it)."""
 
     X: float
     Y: float
@@ -140,6 +151,7 @@ class TrackedCorner:
     turn: float
     heading: float
     done: bool = False
+    sharp: bool | None = None
 
 
 def _wrap(a: float) -> float:
@@ -150,14 +162,24 @@ class CornerTracker:
     """The newest corner seen, carried to the present with the twist the sensor moved with."""
 
     def __init__(
-        self, f: float, cx: float, cy: float, max_age_s: float, gain: float = 1.0, gain_below_rad: float = 0.0
+        self,
+        f: float,
+        cx: float,
+        cy: float,
+        max_age_s: float,
+        gain: float = 1.0,
+        gain_below_rad: float = 0.0,
+        hysteresis_rad: float = 0.0,
     ) -> None:
         self._f, self._cx, self._cy = f, cx, cy
         self.max_age_s = max_age_s
-        # The weight of a new observation of the same corner turning by less than gain_below_rad
-        # (a gentle one); the newest alone otherwise (a sharp corner's turn in place acts on it).
+        # The weight of a new observation of the same corner: in its turn always (the object's),
+        # in its vertex and heading only while it is gentle (turning by less than gain_below_rad);
+        # a sharp corner's newest vertex and heading alone (its turn in place acts on them).
         self.gain = gain
         self.gain_below_rad = gain_below_rad
+        self.hysteresis_rad = hysteresis_rad
+        self._sharp = False  # the tracked corner's class (see CornerConfig.hysteresis_rad)
         self._p: np.ndarray | None = None  # vertex (X, Y, Z) in C [m]
         self._turn = 0.0
         self._heading = 0.0
@@ -202,17 +224,29 @@ class CornerTracker:
             p_prev, turn_prev, heading_prev = previous
             if p_prev is None or np.linalg.norm(self._p[:2] - p_prev[:2]) > SAME_CORNER_M:
                 self.done = False  # another corner
-            elif self.gain < 1.0 and abs(turn) < self.gain_below_rad:  # the same: average the two
+                self._sharp = abs(turn) >= self.gain_below_rad
+            else:  # the same: average the two
                 g = self.gain
-                self._p = p_prev + g * (self._p - p_prev)
                 self._turn = turn_prev + g * _wrap(self._turn - turn_prev)
-                self._heading = _wrap(heading_prev + g * _wrap(self._heading - heading_prev))
+                if not self._sharp:
+                    self._p = p_prev + g * (self._p - p_prev)
+                    self._heading = _wrap(heading_prev + g * _wrap(self._heading - heading_prev))
+                if self._sharp and abs(self._turn) < self.gain_below_rad - self.hysteresis_rad:
+                    self._sharp = False
+                elif not self._sharp and abs(self._turn) >= self.gain_below_rad + self.hysteresis_rad:
+                    self._sharp = True
         if self._p is None or t - self._seen_t > self.max_age_s:
             self._p = None
             self.done = False
             return None
         return TrackedCorner(
-            float(self._p[0]), float(self._p[1]), float(self._p[2]), self._turn, self._heading, self.done
+            float(self._p[0]),
+            float(self._p[1]),
+            float(self._p[2]),
+            self._turn,
+            self._heading,
+            self.done,
+            self._sharp,
         )
 
 
