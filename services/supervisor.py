@@ -79,6 +79,9 @@ HEALTHY_AFTER_S = 30.0  # a child up this long has its back-off reset
 STOP_WAIT_S = 3.0  # SIGTERM, then this long, then SIGKILL
 HUNG_AFTER_S = 3.0  # a running service whose health has not answered this long is hung: restarted
 STARTUP_HUNG_S = 60.0  # one that never answered since its start (imports, a network to load)
+# A silent service whose main thread waited for a CPU this share of the silence or more is starved
+# by a loaded machine, not hung: killing it would cost the machine a restart and the run its data.
+STARVED_SHARE = 0.25
 HEALTH_POLL_S = 1.0  # how often every service's health is asked
 ROUTER = "router"
 FOXGLOVE_PORT = 8765  # the Foxglove app's usual port
@@ -122,6 +125,11 @@ class Child:
     hangs: int = 0  # times it was found hung and killed (each then restarted)
     hung: bool = False  # found hung, killed, not yet restarted
     stopped_since: float | None = None  # when it was first seen stopped by a signal (monotonic)
+    # Its main thread's (CPU time, time waiting for a CPU) [ns] at the last answer (since its start).
+    sched_at_answer: tuple[int, int] = (0, 0)
+    starved_since: float | None = None  # silent but waiting for a CPU, since (monotonic)
+    starved_episodes: int = 0
+    starved_logged: int = 0  # of the episodes, those said in the log
     _reader: threading.Thread | None = None
 
     def start(self) -> None:
@@ -137,6 +145,7 @@ class Child:
         self.started_at = time.monotonic()
         self.restart_at = None
         self.last_answer, self.hung, self.stopped_since = None, False, None
+        self.sched_at_answer, self.starved_since = (0, 0), None
         assert self.process.stdout is not None
         self._reader = threading.Thread(
             target=_prefix_lines, args=(self.name, self.process.stdout), name=f"log-{self.name}", daemon=True
@@ -183,9 +192,28 @@ class Child:
         """How long its health has been silent: since the last answer, else since its start."""
         return now - (self.started_at if self.last_answer is None else self.last_answer)
 
+    def answered(self, now: float) -> None:
+        """Its health answered at ``now``."""
+        self.last_answer = now
+        self.starved_since = None
+        sched = None if self.process is None else main_thread_sched(self.process.pid)
+        if sched is not None:
+            self.sched_at_answer = sched
+
+    def is_starved(self, now: float) -> bool:
+        """Silent because the machine gives it no CPU: its main thread waited in the run queue for
+        ``STARVED_SHARE`` of the silence or more (Linux's ``/proc/PID/schedstat``). Deadlocked or
+        blocked, it waits for no CPU; in a loop on a machine with CPUs to spare, hardly."""
+        sched = None if self.process is None else main_thread_sched(self.process.pid)
+        silent_ns = self.unanswered_s(now) * 1e9
+        if sched is None or silent_ns <= 0.0:
+            return False
+        return sched[1] - self.sched_at_answer[1] >= STARVED_SHARE * silent_ns
+
     def is_hung(self, now: float, hung_after_s: float) -> bool:
         """Running, yet its health silent for ``hung_after_s`` (``STARTUP_HUNG_S`` before a first
-        answer): stopped (SIGSTOP), deadlocked, or stuck in a handler. One seen stopped by a signal
+        answer): stopped (SIGSTOP), deadlocked, or stuck in a handler; not when it is starved of
+        CPU (:meth:`is_starved`: a loaded machine's lowest priorities). One seen stopped by a signal
         for ``hung_after_s`` is hung even before its first answer: that cannot be a slow start."""
         if not self.alive() or self.hung:
             return False
@@ -197,7 +225,14 @@ class Child:
         if self.stopped_since is not None and now - self.stopped_since > hung_after_s:
             return True
         limit = hung_after_s if self.last_answer is not None else max(hung_after_s, STARTUP_HUNG_S)
-        return self.unanswered_s(now) > limit
+        if self.unanswered_s(now) <= limit:
+            return False
+        if not stopped and self.is_starved(now):
+            if self.starved_since is None:
+                self.starved_since = now
+                self.starved_episodes += 1
+            return False
+        return True
 
     def kill_hung(self) -> None:
         """SIGKILL its group (a stopped process takes no SIGTERM); :meth:`check` then sees the exit
@@ -241,6 +276,16 @@ def process_stopped(pid: int) -> bool:
         return False
     # "pid (comm) state ...": comm may hold spaces and parentheses, the state follows the last ")".
     return stat[stat.rfind(")") + 2 : stat.rfind(")") + 3] in ("T", "t")
+
+
+def main_thread_sched(pid: int) -> tuple[int, int] | None:
+    """(CPU time, time waiting for a CPU) [ns] of the process's main thread, as Linux's
+    ``/proc/PID/schedstat`` says; None where there is none (another OS, a process gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/schedstat").read_text().split()
+        return int(fields[0]), int(fields[1])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _signal_group(pid: int, sig: signal.Signals) -> None:
@@ -577,7 +622,7 @@ class Supervisor:
         for name in answers:
             child = self.children.get(name)
             if child is not None and child.alive():
-                child.last_answer = now
+                child.answered(now)
         with self.watch.lock:
             running = self.watch.run_start_ns is not None and self.watch.report is None
         for name, health in answers.items():
@@ -597,6 +642,13 @@ class Supervisor:
                     f"{child.unanswered_s(now):.1f} s{stopped}; killing it"
                 )
                 child.kill_hung()
+            elif child.starved_episodes > child.starved_logged:
+                child.starved_logged = child.starved_episodes
+                _log(
+                    f"{child.name} (pid {child.pid}) is slow, not hung: its health has not answered for "
+                    f"{child.unanswered_s(now):.1f} s while it waited for a CPU (a loaded machine); "
+                    "not restarted"
+                )
 
     def _ask_for_report(self, session: Any) -> None:
         """Interrupted: the referee's metrics of the run so far."""
@@ -633,6 +685,7 @@ class Supervisor:
                 details[f"restarts.{name}"] = child.restarts
                 details[f"pid.{name}"] = child.pid
                 details[f"hangs.{name}"] = child.hangs
+                details[f"starved.{name}"] = child.starved_episodes
                 details[f"hung.{name}"] = child.hung or child.is_hung(now, self.hung_after_s)
             health = Health(
                 header=Header(stamp_ns=time.time_ns()),
@@ -683,6 +736,8 @@ class Supervisor:
                 "pids": [] if child is None else child.pids,
                 "restarts": 0 if child is None else child.restarts,
                 "hangs": 0 if child is None else child.hangs,  # of the restarts, those for a hang
+                # Times it fell silent while waiting for a CPU (not restarted for it).
+                "starved": 0 if child is None else child.starved_episodes,
                 "rate_hz": float(np.median(rates)) if rates else None,
             }
         return {

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
 import time
 import uuid
 from pathlib import Path
 
 from services.graph import FEATURE_GRAPH, GraphConfig, load_graph
-from services.supervisor import STARTUP_HUNG_S, Child, process_stopped
+from services.supervisor import STARTUP_HUNG_S, Child, main_thread_sched, process_stopped
 from services.tools.status import collect_status
 from tests.helpers import free_port, wait_until
 from tests.test_up import ALL_UP, Setup, Up, assert_nothing_left, read_summary, write_scenario
@@ -101,3 +102,40 @@ def test_a_service_stopped_before_its_first_answer_is_hung_after_hung_after_not_
 def test_a_process_gone_or_running_is_not_stopped() -> None:
     assert not process_stopped(os.getpid())
     assert not process_stopped(2**22 + 12345)  # above Linux's largest pid: no such process
+
+
+SPIN = "while True: pass"
+
+
+def test_a_service_silent_for_want_of_a_cpu_is_slow_not_hung() -> None:
+    """A service at the lowest priority on a CPU that two busy processes hold answers late or not
+    at all: its main thread waits in the run queue, which a hung one (blocked, deadlocked) does
+    not. It is not killed for it; one asleep is."""
+    cpu = min(os.sched_getaffinity(0))
+    hogs = [subprocess.Popen([sys.executable, "-c", SPIN]) for _ in range(2)]
+    starved = Child("logger", [sys.executable, "-c", f"import os\nos.nice(19)\n{SPIN}"], dict(os.environ))
+    asleep = Child("controller", [sys.executable, "-c", "import time; time.sleep(120)"], dict(os.environ))
+    try:
+        starved.start()
+        asleep.start()
+        for pid in [h.pid for h in hogs] + [starved.pid]:
+            os.sched_setaffinity(pid, {cpu})
+        assert starved.pid is not None and main_thread_sched(starved.pid) is not None
+        assert main_thread_sched(2**22 + 12345) is None  # no such process
+        t0 = time.monotonic()
+        starved.answered(t0)
+        asleep.answered(t0)
+        time.sleep(2.0)
+        now = time.monotonic()
+        assert starved.is_starved(now), (main_thread_sched(starved.pid), starved.sched_at_answer)
+        assert not starved.is_hung(now, 1.0) and starved.starved_episodes == 1
+        assert not starved.is_hung(now + 0.1, 1.0) and starved.starved_episodes == 1  # one episode
+        assert not asleep.is_starved(now) and asleep.is_hung(now, 1.0)
+        starved.answered(now)  # it answered: the episode is over
+        assert starved.starved_since is None
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+        starved.stop(wait_s=2.0)
+        asleep.stop(wait_s=2.0)
