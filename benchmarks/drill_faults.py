@@ -20,8 +20,10 @@ A SIGSTOPped service is found hung by the supervisor (``--hung-after``), killed 
 The logger's faults stop nothing (it is off the control path): its ``resume_s`` is 0.
 
     python benchmarks/drill_faults.py [--long] [--level image|feature] [--resume auto|on_request]
+        [--services NAME ...] [--repeats N] [--write]
 
-prints one line of JSON: the figures, ``passed`` and the machine.
+prints one line of JSON: the figures, ``passed`` and the machine; ``--write`` (with ``--resume
+on_request``) puts them in docs/safety.md, section ``drill-faults-on_request``.
 """
 
 from __future__ import annotations
@@ -45,13 +47,16 @@ from up_harness import UpRun, pipeline_graph
 from services.graph import DEFAULT_GRAPH, FEATURE_GRAPH, load_graph
 from services.resume import request_resume
 from services.safety_limits import task_bounds
-from services.tools.provenance import machine_info
+from services.tools.provenance import machine_info, write_section
 from shared.access import OPERATOR_USER
 from shared.bus import AliveWatcher, open_session, request, subscribe_robot
 from shared.messages import AppliedTwist, TwistCommand, decode
 from shared.pipeline.node import FUTURE_TOLERANCE_NS
 
 LONG_REPEATS, SHORT_REPEATS = 20, 1
+REPO = Path(__file__).resolve().parents[1]
+DOC = REPO / "docs" / "safety.md"
+ON_REQUEST_SECTION = "drill-faults-on_request"  # this drill's --write; drills.py writes "drill-faults"
 RESUME_BOUND_S = 2.0  # the issue's: motion again within 2 s of ready
 HOLD_S = 3.0  # on_request: how long the drill watches for motion before it asks for a resume
 FAULT_TIMEOUT_S = 120.0  # a fault's restart and motion again, on a loaded machine
@@ -194,6 +199,11 @@ def run(
         changes = {"controller": {"safety": {**_safety(level), "resume": resume}}}
         graph_path = pipeline_graph(level, out, without=("referee",), port=port, changes=changes)
         graph = load_graph(graph_path)
+        unknown = sorted(set(services or ()) - set(graph.nodes))
+        if unknown:
+            raise ValueError(
+                f"no such service in the graph: {', '.join(unknown)} (it has {', '.join(graph.nodes)})"
+            )
         names = [s for s in (services or tuple(graph.nodes)) if s in graph.nodes]
         watch = Watch(
             task_bounds(graph), round((graph.controller.safety.max_measurement_age_s + STALE_SLACK_S) * 1e9)
@@ -388,8 +398,43 @@ def main() -> None:
     parser.add_argument("--level", choices=("image", "feature"), default="image")
     parser.add_argument("--resume", choices=("auto", "on_request"), default="auto")
     parser.add_argument("--port", type=int, default=None, help="the router's TCP port (default: a free one)")
+    parser.add_argument("--services", nargs="+", default=None, help="only these services (default: all)")
+    parser.add_argument(
+        "--repeats", type=int, default=None, help="faults of each kind per service (default: by --long)"
+    )
+    parser.add_argument(
+        "--write",
+        action="store_true",
+        help=f"with --resume on_request: write the figures in {DOC.relative_to(REPO)} (section "
+        f"{ON_REQUEST_SECTION}; benchmarks/drills.py --write writes the auto variant's)",
+    )
     args = parser.parse_args()
-    print(json.dumps(run(args.long, args.level, args.resume, port=args.port)))
+    if args.write and args.resume != "on_request":
+        parser.error("--write is for --resume on_request (drills.py --write writes the auto variant)")
+    if args.repeats is not None and args.repeats < 1:
+        parser.error(f"--repeats must be at least 1, got {args.repeats}")
+    # The drill runs without the referee (see the module docstring), with a logger.
+    nodes = (
+        set(load_graph(DEFAULT_GRAPH if args.level == "image" else FEATURE_GRAPH).nodes) - {"referee"}
+    ) | {"logger"}
+    unknown = sorted(set(args.services or ()) - nodes)
+    if unknown:
+        parser.error(
+            f"--services: no such service: {', '.join(unknown)} (there are {', '.join(sorted(nodes))})"
+        )
+    result = run(
+        args.long,
+        args.level,
+        args.resume,
+        repeats=args.repeats,
+        services=tuple(args.services) if args.services else None,
+        port=args.port,
+    )
+    print(json.dumps(result))
+    if args.write and result.get("why") is None:
+        body = f"```json\n{json.dumps(result, sort_keys=True, indent=1)}\n```"
+        command = "nice -n 10 .venv/bin/python benchmarks/drill_faults.py " + " ".join(sys.argv[1:])
+        write_section(DOC, ON_REQUEST_SECTION, body, command.strip())
 
 
 if __name__ == "__main__":
