@@ -156,6 +156,20 @@ def test_the_readmes_results_are_the_generated_ones() -> None:
     assert checked >= 4
 
 
+def test_the_readmes_generalization_figures_are_the_benchmarks() -> None:
+    text, page = README.read_text(), (ROOT / "docs" / "generalization.md").read_text()
+    assert "*Written by `python benchmarks/generalization.py" in page
+    lines = text.splitlines()
+    tables = [rows for start, rows in figure_tables(text) if "generated contours" in lines[start]]
+    assert len(tables) == 1, "the README's table of generated contours"
+    checked = 0
+    for row in tables[0]:
+        for cell in row[2:]:
+            assert cell in page, f"README's {cell} is not in docs/generalization.md"
+            checked += 1
+    assert checked >= 12
+
+
 def test_every_page_the_readme_names_exists() -> None:
     named = set(re.findall(r"`(docs/[\w-]+\.md|CHANGELOG\.md)`", README.read_text()))
     assert named and all((ROOT / n).is_file() for n in named), sorted(
