@@ -165,6 +165,13 @@ def check_joint_vector(q: object, name: str = "q") -> np.ndarray:
     return arr
 
 
+def wrap_joint_angles(q: np.ndarray) -> np.ndarray:
+    """Joint angles [rad] in (-pi, pi], as a Gen3 reports them (Kortex: 0 to 360 degrees): the same
+    posture (the kinematics is periodic in each joint), and a continuous joint's angle stays
+    bounded however many turns it has made. The limited joints' ranges lie inside it already."""
+    return np.pi - np.mod(np.pi - np.asarray(q, dtype=float), 2.0 * np.pi)
+
+
 def rotation_vector(R: np.ndarray) -> np.ndarray:
     """The rotation vector (axis * angle, angle in [0, pi]) of a rotation matrix: log(R)."""
     w = np.array((R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]))

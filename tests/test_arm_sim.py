@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from shared.kinematics import N_JOINTS, Gen3Kinematics, Gen3Parameters, rotation_vector
+from shared.kinematics import N_JOINTS, Gen3Kinematics, Gen3Parameters, rotation_vector, wrap_joint_angles
 from shared.kinematics_codegen import SensorKinematics
-from shared.sim.arm_sim import ArmSimConfig, Push, SimulatedArm
+from shared.messages import MAX_JOINT_ANGLE, Header, JointState
+from shared.sim.arm_sim import ArmSimConfig, Push, SimulatedArm, SimulatedGen3
 
 HOME = np.deg2rad([0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0])
 
@@ -256,3 +257,26 @@ def test_compiled_sensor_kinematics_match_numpy() -> None:
             fast.sensor_pose(np.zeros(6))
         with pytest.raises(ValueError, match="shape"):
             fast.sensor_twist(np.zeros(N_JOINTS), np.zeros(1))
+
+
+def test_a_continuous_joint_that_turns_many_times_is_reported_within_a_half_turn(
+    kin: Gen3Kinematics, q_contour: np.ndarray
+) -> None:
+    """Round a closed contour the sensor turns once a lap, and so does a continuous joint: 17 laps
+    of a soak took it past a JointState's 100 rad, and the bridge could publish no joint state
+    again. The simulated Gen3 reports the angles as a real one does, in (-pi, pi] (the same
+    posture), and a joint state of them is valid."""
+    arm = SimulatedArm(kin, q_contour)
+    gen3 = SimulatedGen3(arm)
+    gen3.begin(0.0)
+    gen3.send_twist(0.0, np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.8]))  # its turn rate bound
+    t = 0.0
+    for t in np.arange(0.5, 150.0, 0.5):  # about 19 turns
+        q, q_dot = gen3.read(float(t))
+        assert np.all(q > -math.pi) and np.all(q <= math.pi), q
+        JointState(header=Header(stamp_ns=1), q=q, q_dot=q_dot)
+    assert np.max(np.abs(arm.q)) > MAX_JOINT_ANGLE  # the integrated angle did wind up
+    np.testing.assert_allclose(kin.sensor_pose(gen3.read(t)[0]), arm.sensor_pose(), atol=1e-9)
+    np.testing.assert_allclose(
+        wrap_joint_angles(np.array([math.pi, -math.pi, 3 * math.pi, 0.1])), [math.pi, math.pi, math.pi, 0.1]
+    )

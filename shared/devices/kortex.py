@@ -59,6 +59,7 @@ from shared.kinematics import (
     Gen3Parameters,
     check_transform,
     damped_least_squares,
+    wrap_joint_angles,
 )
 from shared.pipeline.config import Strict
 
@@ -183,9 +184,7 @@ def actuator_feedback_to_si(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Actuator positions [deg, Kortex reports 0 to 360] and velocities [deg/s] as joint
     positions [rad, wrapped to (-pi, pi]] and velocities [rad/s]."""
-    q = np.radians(position_deg)
-    q = np.pi - np.mod(np.pi - q, 2.0 * np.pi)  # (-pi, pi]: the DH model's range for the limited joints
-    return q, np.radians(velocity_deg_s)
+    return wrap_joint_angles(np.radians(position_deg)), np.radians(velocity_deg_s)
 
 
 # --- configuration ---------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ from shared.kinematics import (
     check_joint_vector,
     damped_least_squares,
     scale_to_velocity_limits,
+    wrap_joint_angles,
 )
 from shared.sim.arm_step import ArmStep, joint_centering
 
@@ -258,8 +259,10 @@ class SimulatedGen3(Arm):
             self.arm.step(t - self._t0)
 
     def read(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The joints as a Gen3 reports them: angles in (-pi, pi] (a continuous joint that has
+        turned round a closed contour many times stays within a JointState's range)."""
         self._advance(t)
-        return self.arm.q, self.arm.q_dot
+        return wrap_joint_angles(self.arm.q), self.arm.q_dot
 
     def send_twist(self, t: float, twist_C: np.ndarray) -> None:
         self._advance(t)
