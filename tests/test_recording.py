@@ -60,9 +60,7 @@ LONG_RUN_S = 30.0
 FILE_S = 10.0  # the long run's max_file_s
 KILL_AFTER_S = 3.5
 # A SIGKILL loses the open chunk: at most chunk_max_s (1 s) of data, plus the timer's check
-# (0.1 s) and the delivery; loose, for a shared machine. On a loaded one the logger also lags
-# behind the publishers (it runs at the lowest priority): what it had not received yet is lost
-# too, so the bound is this plus the largest lag its recording shows (log time - publish time).
+# (0.1 s) and the delivery; loose, for a shared machine.
 LOSS_BOUND_S = 1.6
 METADATA = {"graph", "scenario", "version", "git_commit"}
 
@@ -192,13 +190,6 @@ def vbt(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-def largest_lag_s(path: Path) -> float:
-    """The largest log time - publish time of a recording's messages [s]: how far the logger lagged."""
-    with path.open("rb") as f:
-        lags = [(m.log_time - m.publish_time) / NS for _, _, m in make_reader(f).iter_messages()]
-    return max(lags, default=0.0)
-
-
 def by_topic(path: Path) -> dict[str, list[int]]:
     """Sequence numbers per topic, read with mcap's own (indexed) reader: the file must be whole."""
     out: dict[str, list[int]] = defaultdict(list)
@@ -260,10 +251,7 @@ def test_a_logger_killed_outright_is_recovered_but_for_its_last_second(
         lost = [sent for sent in feed.sent if sent[0] > sequences[-1]]
         if lost:
             oldest_lost_s = max(oldest_lost_s, (killed_ns - lost[0][1]) / NS)
-    lag_s = largest_lag_s(out)
-    assert oldest_lost_s <= LOSS_BOUND_S + lag_s, (
-        f"lost messages published {oldest_lost_s:.2f} s before the kill (the logger lagged {lag_s:.2f} s)"
-    )
+    assert oldest_lost_s <= LOSS_BOUND_S, f"lost messages published {oldest_lost_s:.2f} s before the kill"
     sent = sum(len(f.sent) for f in feeds)
     print(f"\nSIGKILL: kept {kept} of {sent}; the oldest lost was published {oldest_lost_s:.2f} s before")
 
