@@ -59,8 +59,8 @@ NS = 1_000_000_000
 LONG_RUN_S = 30.0
 FILE_S = 10.0  # the long run's max_file_s
 KILL_AFTER_S = 3.5
-# A SIGKILL loses the open chunk: at most chunk_max_s (1 s) of data, plus the timer's check
-# (0.1 s) and the delivery; loose, for a shared machine.
+# A SIGKILL of a logger that has written all it received loses the open chunk: at most
+# chunk_max_s (1 s) of data before the last message, plus the delivery; loose, for a shared machine.
 LOSS_BOUND_S = 1.6
 METADATA = {"graph", "scenario", "version", "git_commit"}
 
@@ -103,6 +103,26 @@ def logger_process(graph: Path, robot: str, tool: zenoh.Session) -> Iterator[sub
             if proc.poll() is None:
                 proc.kill()
             proc.wait(10)
+
+
+def recorder_drained(tool: zenoh.Session, robot: str) -> bool:
+    """Whether the logger has handed its node every sample it received: two health answers in a
+    row with nothing queued and nothing received in between (its own log lines count too, so a
+    count alone cannot say that the last message sent has arrived)."""
+    answers = []
+    for _ in range(2):
+        health = query_health(tool, robot, "logger", 2.0)
+        if health is None:
+            return False
+        answers.append(
+            (
+                health.details.get("executor.received.recording"),
+                health.details.get("executor.queued.recording"),
+            )
+        )
+        time.sleep(0.2)
+    (received, queued), (again, queued_again) = answers
+    return received is not None and received == again and queued == 0 and queued_again == 0
 
 
 def cpu_seconds(pid: int) -> float:
@@ -208,8 +228,10 @@ def test_a_logger_killed_outright_is_recovered_but_for_its_last_second(
     tmp_path: Path, bus: BusConfig, tool: zenoh.Session
 ) -> None:
     robot = unique_robot()
-    # Chunks far bigger than what flows: only their age (chunk_max_s = 1 s) ends them.
-    graph = write_graph(tmp_path, robot, bus, chunk_size_bytes=1 << 30)
+    # Chunks far bigger than what flows: only their age (chunk_max_s = 1 s) ends them, checked as
+    # each message comes (the timer's check, every 20 s, never comes): the chunk open when the
+    # last message came is still open at the kill, however long the logger takes to catch up.
+    graph = write_graph(tmp_path, robot, bus, chunk_size_bytes=1 << 30, rate_hz=0.05)
     feeds = [
         Feed("sensor/frame", 15.0, frames(), StreamKind.FRAME),
         Feed("segmenter/measurement", 15.0, [measurement()]),
@@ -217,9 +239,13 @@ def test_a_logger_killed_outright_is_recovered_but_for_its_last_second(
     ]
     with logger_process(graph, robot, tool) as proc:
         publish(tool, robot, feeds, KILL_AFTER_S)
-        killed_ns = time.time_ns()
+        # What the logger has not taken from its queue yet is lost too, whatever its chunks: on a
+        # busy machine (it runs at nice 10) that can be seconds. The bound is the open chunk's,
+        # so the kill comes once it has written all it received.
+        assert wait_until(lambda: recorder_drained(tool, robot), 60.0), "the logger never caught up"
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
+    last_sent_ns = max(f.sent[-1][1] for f in feeds)
     (path,) = (tmp_path / "rec").iterdir()
     assert path.name == f"{robot}-0.mcap"
 
@@ -250,10 +276,15 @@ def test_a_logger_killed_outright_is_recovered_but_for_its_last_second(
             assert sequences == list(range(len(sequences))), feed.stream
         lost = [sent for sent in feed.sent if sent[0] > sequences[-1]]
         if lost:
-            oldest_lost_s = max(oldest_lost_s, (killed_ns - lost[0][1]) / NS)
-    assert oldest_lost_s <= LOSS_BOUND_S, f"lost messages published {oldest_lost_s:.2f} s before the kill"
+            oldest_lost_s = max(oldest_lost_s, (last_sent_ns - lost[0][1]) / NS)
+    assert oldest_lost_s <= LOSS_BOUND_S, (
+        f"lost messages published {oldest_lost_s:.2f} s before the last one it received"
+    )
     sent = sum(len(f.sent) for f in feeds)
-    print(f"\nSIGKILL: kept {kept} of {sent}; the oldest lost was published {oldest_lost_s:.2f} s before")
+    print(
+        f"\nSIGKILL: kept {kept} of {sent};"
+        f" the oldest lost was published {oldest_lost_s:.2f} s before the last sent"
+    )
 
 
 # --- 2 and 3: a long run over Zenoh ---------------------------------------------------------------
