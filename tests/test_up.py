@@ -41,7 +41,7 @@ from mcap.reader import make_reader
 from services.graph import GraphConfig, load_graph
 from shared.access import SUPERVISOR_USER
 from shared.bus import RawSample, open_session, subscribe_robot
-from shared.messages import RefereeStatus, SafetyStatus, TwistCommand, decode
+from shared.messages import ContourMeasurement, RefereeStatus, SafetyStatus, TwistCommand, decode
 from shared.safety import SafetyMode
 from tests.helpers import free_port
 
@@ -415,7 +415,13 @@ def test_a_killed_segmenter_stops_the_arm_is_restarted_and_the_run_completes(tmp
     # measured between the stop and the kill.
     measured = recorded(paths, setup.robot, "segmenter/measurement")
     last = max(log for log, _, _ in measured if log < t_kill_ns)
-    first, first_capture = min((log, stamp) for log, stamp, _ in measured if log > t_kill_ns)
+    # The new segmenter's: its epoch (its start) is after the kill. (On a busy machine the old
+    # one's last measurement, of a frame captured before the kill, can reach the logger after it.)
+    first, first_capture = min(
+        (log, stamp)
+        for log, stamp, data in measured
+        if decode(ContourMeasurement, data).header.epoch > t_kill_ns
+    )
     assert first_capture > t_kill_ns
     if stop.since_ns >= t_kill_ns:
         assert resumed.header.stamp_ns > first_capture
