@@ -198,11 +198,15 @@ def crest_depth(depth_m: np.ndarray, u: float, v: float, window_px: int = CREST_
     rows = slice(max(vi - window_px, 0), min(vi + window_px + 1, h))
     cols = slice(max(ui - 1, 0), min(ui + 2, w))
     patch = depth_m[rows, cols]
-    if patch.size == 0 or not np.any(np.isfinite(patch)):
+    finite = np.isfinite(patch)
+    if patch.size == 0 or not finite.any():
         return None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows give NaN, dropped below
-        per_row = np.nanmedian(np.where(np.isfinite(patch), patch, np.nan), axis=1)
+    if finite.all():  # the usual case: np.median, a tenth of np.nanmedian's cost, the same numbers
+        per_row = np.median(patch, axis=1)
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows give NaN, dropped below
+            per_row = np.nanmedian(np.where(finite, patch, np.nan), axis=1)
     per_row = per_row[np.isfinite(per_row)]
     return float(per_row.min()) if per_row.size else None
 
