@@ -45,6 +45,7 @@ from services.sensor import command_line_source
 from services.tools.report import write_run_report
 from shared.access import SUPERVISOR_USER
 from shared.bus import (
+    EXIT_DEADLINE_S,
     BusError,
     OpenCancelledError,
     RawSample,
@@ -76,7 +77,9 @@ from shared.safety import SafetyMode
 BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 8.0
 HEALTHY_AFTER_S = 30.0  # a child up this long has its back-off reset
-STOP_WAIT_S = 3.0  # SIGTERM, then this long, then SIGKILL
+# SIGTERM, then this long, then SIGKILL: past a service's own exit watchdog (a session whose
+# closing hangs ends the process itself after EXIT_DEADLINE_S, and says so in its log).
+STOP_WAIT_S = EXIT_DEADLINE_S + 1.0
 HUNG_AFTER_S = 3.0  # a running service whose health has not answered this long is hung: restarted
 STARTUP_HUNG_S = 60.0  # one that never answered since its start (imports, a network to load)
 # A silent service whose main thread waited for a CPU this share of the silence or more is starved
