@@ -168,16 +168,16 @@ class CornerTracker:
         cy: float,
         max_age_s: float,
         gain: float = 1.0,
-        gain_below_rad: float = 0.0,
+        sharp_from_rad: float = 0.0,
         hysteresis_rad: float = 0.0,
     ) -> None:
         self._f, self._cx, self._cy = f, cx, cy
         self.max_age_s = max_age_s
         # The weight of a new observation of the same corner: in its turn always (the object's),
-        # in its vertex and heading only while it is gentle (turning by less than gain_below_rad);
+        # in its vertex and heading only while it is gentle (turning by less than sharp_from_rad);
         # a sharp corner's newest vertex and heading alone (its turn in place acts on them).
         self.gain = gain
-        self.gain_below_rad = gain_below_rad
+        self.sharp_from_rad = sharp_from_rad
         self.hysteresis_rad = hysteresis_rad
         self._sharp = False  # the tracked corner's class (see CornerConfig.hysteresis_rad)
         self._p: np.ndarray | None = None  # vertex (X, Y, Z) in C [m]
@@ -224,16 +224,16 @@ class CornerTracker:
             p_prev, turn_prev, heading_prev = previous
             if p_prev is None or np.linalg.norm(self._p[:2] - p_prev[:2]) > SAME_CORNER_M:
                 self.done = False  # another corner
-                self._sharp = abs(turn) >= self.gain_below_rad
+                self._sharp = abs(turn) >= self.sharp_from_rad
             else:  # the same: average the two
                 g = self.gain
                 self._turn = turn_prev + g * _wrap(self._turn - turn_prev)
                 if not self._sharp:
                     self._p = p_prev + g * (self._p - p_prev)
                     self._heading = _wrap(heading_prev + g * _wrap(self._heading - heading_prev))
-                if self._sharp and abs(self._turn) < self.gain_below_rad - self.hysteresis_rad:
+                if self._sharp and abs(self._turn) < self.sharp_from_rad - self.hysteresis_rad:
                     self._sharp = False
-                elif not self._sharp and abs(self._turn) >= self.gain_below_rad + self.hysteresis_rad:
+                elif not self._sharp and abs(self._turn) >= self.sharp_from_rad + self.hysteresis_rad:
                     self._sharp = True
         if self._p is None or t - self._seen_t > self.max_age_s:
             self._p = None
