@@ -81,6 +81,11 @@ class Watch:
     # (command seq, applied stamp) of motion whose command had not arrived yet
     unresolved: list[tuple[int, int]] = field(default_factory=list)
     last_motion_ns: int = 0  # receive time of the latest non-zero applied twist
+    # The stamp of the first command received: the bridge's answers may reach the watch before
+    # the controller's commands do (each publisher learns of the subscription in its own time),
+    # so motion applied before then answers a command the watch could not see.
+    first_command_ns: int | None = None
+    unchecked_at_start: int = 0  # such motion (not counted as stale)
     applied: int = 0
     out_of_bounds: list[str] = field(default_factory=list)
     stale_motion: list[str] = field(default_factory=list)
@@ -92,6 +97,8 @@ class Watch:
             if stream == "twist":
                 command = decode(TwistCommand, sample.payload)
                 with self.cond:
+                    if self.first_command_ns is None:
+                        self.first_command_ns = command.header.stamp_ns
                     same = self.commands.pop(command.header.seq, [])  # re-inserted: newest last
                     self.commands[command.header.seq] = [*same[-(INCARNATIONS_KEPT - 1) :], command]
                     while len(self.commands) > COMMANDS_KEPT:
@@ -155,6 +162,8 @@ class Watch:
                 command = self._command(seq, applied_ns)
                 if command is not None:
                     self._check(command)
+                elif self.first_command_ns is None or applied_ns < self.first_command_ns + 10**9:
+                    self.unchecked_at_start += 1  # its command came before the watch could see one
                 else:
                     offsets = [(c.header.stamp_ns - applied_ns) / 1e9 for c in self.commands.get(seq, [])]
                     seen = ", ".join(f"{o:+.3f}" for o in offsets) or "none"
@@ -219,9 +228,9 @@ def run(
                 open_session(up.tool_graph.bus, "tool", user="logger") as session,
                 open_session(up.tool_graph.bus, "tool", user=OPERATOR_USER) as operator,
             ):
-                subscribers = [
+                subscribers = [  # the commands first: their answers are checked against them
                     subscribe_robot(session, graph.robot, watch.on_sample, pattern=p)
-                    for p in ("bridge/applied_twist", "controller/twist")
+                    for p in ("controller/twist", "bridge/applied_twist")
                 ]
                 alive = AliveWatcher(session, graph.robot)
                 try:
@@ -277,6 +286,7 @@ def run(
         "resume_bound_s": RESUME_BOUND_S,
         "moved_before_resume": moved_early,
         "watch_errors": watch.errors,
+        "unchecked_at_start": watch.unchecked_at_start,
         "why": why,
         "per_kind": per_kind(faults),
         # Every fault when few; else those that went wrong (the kinds' figures summarise the rest).

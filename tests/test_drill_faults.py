@@ -62,6 +62,9 @@ def test_the_watch_matches_motion_to_its_own_controllers_command_of_that_number(
         )
         return RawSample("vbt/r/bridge/applied_twist", encode(message), stamp_ns)
 
+    # Before the watch saw any command, an answer to one it could not see (its subscription to
+    # the commands not yet live): not judged.
+    watch.on_sample(applied(3, t - NS // 2))
     watch.on_sample(command(5, t, 1.6))  # the first controller's, built while stopped
     watch.on_sample(command(5, t + 30 * NS, 0.05))  # the restarted one's
     watch.on_sample(applied(5, t + 30 * NS + NS // 50))
@@ -73,5 +76,5 @@ def test_the_watch_matches_motion_to_its_own_controllers_command_of_that_number(
     watch.on_sample(applied(8, t + 31 * NS))
     watch.on_sample(applied(7, t + 32 * NS))  # no command 7 ever
     watch.finish()
-    assert watch.errors == 0 and watch.applied == 4
+    assert watch.errors == 0 and watch.applied == 5 and watch.unchecked_at_start == 1
     assert len(watch.stale_motion) == 1 and watch.stale_motion[0].startswith("seq 7: no such command seen")
