@@ -11,12 +11,13 @@ one: ``DIR/<robot>-<n>.mcap``.
 Chunks (LZ4) are written, and the file flushed to the OS, when they reach ``chunk_size_bytes``
 (uncompressed) or when their oldest message is ``chunk_max_s`` old, whichever comes first; the
 node's timer checks the age while the bus is quiet. A logger killed outright (SIGKILL, a power cut
-aside) so loses at most its last chunk: about the last ``chunk_max_s`` of data it received
-(``vbt recover`` restores the rest), and the samples still in its queue (a logger starved of the
-CPU falls behind: ``executor.queued.recording`` in its health). With ``max_file_bytes`` or ``max_file_s`` the recording goes on in the next
-file, ``<robot>-<n+1>.mcap``, before the current one would grow beyond about that size (its data
-section, counted uncompressed; a larger message gets a file of its own) or span that much log
-time; each file is complete in itself: the metadata again, every channel and schema again.
+aside) so loses at most its last chunk: about the last ``chunk_max_s`` of data it received (``vbt
+recover`` restores the rest), and the samples still in its queue (a logger starved of the CPU falls
+behind: ``executor.queued.recording`` in its health). With ``max_file_bytes`` or ``max_file_s`` the
+recording goes on in the next file, ``<robot>-<n+1>.mcap``, before the current one would grow
+beyond about that size (its data section, counted uncompressed; a larger message gets a file of its
+own) or span that much log time; each file is complete in itself: the metadata again, every
+channel and schema again.
 
 Views (``views``, on by default): beside the raw channels, the Foxglove app's view of the same
 messages, which it opens with no extension (``shared/foxglove_views.py``; the frames' views at most
