@@ -9,9 +9,9 @@ is stopped (SIGTERM) and its recording read back.
 
 Passes when, after the warm-up (the first fifth of the run, at least 20 s), no service's resident
 memory grew by 5 % or more, no queue grew (its median over the last third of the run above its
-median over the first third by more than 4 items and half), no service was restarted, and the
-recording is complete (every file ends cleanly, no sequence gap on any stream but the frames, which
-travel with DROP congestion).
+median over the first third by more than 4 items and half; a recorder's queue, drained a batch at a
+time, by more than a batch), no service was restarted, and the recording is complete (every file
+ends cleanly, no sequence gap on any stream but the frames, which travel with DROP congestion).
 
     python benchmarks/drill_soak.py [--long] [--level image|feature] [--duration S]
 
@@ -37,11 +37,16 @@ from up_harness import UpRun, pipeline_graph, rss_bytes
 from services.tools.provenance import machine_info
 from services.tools.report_load import load_runs
 from services.tools.report_metrics import run_entry
+from shared.pipeline.zenoh_executor import RECORDING_BATCH
 
 LONG_S, SHORT_S = 1800.0, 90.0
 RSS_GROWTH_LIMIT = 0.05
 WARM_UP_SHARE, WARM_UP_MIN_S = 0.2, 20.0
 QUEUE_SLACK_ITEMS, QUEUE_SLACK_SHARE = 4.0, 0.5
+# A recorder's queue is drained a batch at a time (up to RECORDING_BATCH samples, or every 100 ms):
+# anywhere up to a batch is its normal depth, and a logger at a low priority on a loaded machine
+# sits higher in that range without growing.
+QUEUE_SLACK_BY_KEY = {"executor.queued.recording": float(RECORDING_BATCH)}
 QUEUE_KEYS = ("executor.queued.", "executor.delayed_emits", "pending")
 DROPPING_STREAMS = ("sensor/frame",)  # DROP congestion: a gap there is by design
 
@@ -90,7 +95,8 @@ def analyse(samples: list[dict[str, Any]], duration_s: float) -> dict[str, Any]:
         if third >= 2:
             first = _median([v for v in series[:third] if v is not None])
             last = _median([v for v in series[-third:] if v is not None])
-            if last > first + max(QUEUE_SLACK_ITEMS, QUEUE_SLACK_SHARE * first):
+            slack = QUEUE_SLACK_BY_KEY.get(key, QUEUE_SLACK_ITEMS)
+            if last > first + max(slack, QUEUE_SLACK_SHARE * first):
                 growing.append(f"{name}/{key}: {first:g} -> {last:g}")
     return {
         "warm_up_s": warm,

@@ -249,19 +249,25 @@ def assert_summary_pids(summary: dict[str, Any], up: Up) -> None:
 # --- vbt status while it runs ------------------------------------------------------------------------
 
 
-def status_json(setup: Setup, up: Up) -> dict[str, Any]:
-    result = vbt("status", "--json", "--config", str(setup.written))
-    assert result.returncode == 0, f"{result.stderr}\n{up.tail()}"
-    status = json.loads(result.stdout)
-    services = status["services"]
-    assert set(setup.nodes) <= set(services)
-    for name, entry in services.items():
-        assert set(entry) == STATUS_KEYS, (name, entry)
-        assert isinstance(entry["alive"], bool)
-        assert entry["pid"] is None or isinstance(entry["pid"], int)
-        assert entry["restarts"] is None or isinstance(entry["restarts"], int)
-        assert entry["health"] is None or entry["health"]["service"] == name
-    return status
+def status_json(setup: Setup, up: Up, timeout_s: float = 60.0) -> dict[str, Any]:
+    """`vbt status --json`, asked again until every service's health has answered (a service at
+    a low priority on a loaded machine may miss one status's wait), at most ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        result = vbt("status", "--json", "--timeout", "3", "--config", str(setup.written))
+        assert result.returncode == 0, f"{result.stderr}\n{up.tail()}"
+        status = json.loads(result.stdout)
+        services = status["services"]
+        assert set(setup.nodes) <= set(services)
+        for name, entry in services.items():
+            assert set(entry) == STATUS_KEYS, (name, entry)
+            assert isinstance(entry["alive"], bool)
+            assert entry["pid"] is None or isinstance(entry["pid"], int)
+            assert entry["restarts"] is None or isinstance(entry["restarts"], int)
+            assert entry["health"] is None or entry["health"]["service"] == name
+        if all(services[n]["health"] is not None for n in setup.nodes) or time.monotonic() > deadline:
+            return status
+        time.sleep(0.5)
 
 
 class Watch:
@@ -319,6 +325,7 @@ def assert_every_service_up(
         assert entry["alive"], name
         assert entry["pid"] == started[name][-1], name
         assert entry["restarts"] == (restarts or {}).get(name, 0), name
+        assert entry["health"] is not None, f"{name}'s health never answered"
         assert entry["health"]["state"] in ("ready", "degraded"), (name, entry["health"]["state"])
 
 
