@@ -11,7 +11,9 @@ every rejection is counted by its reason.
 :class:`Latch` is the bridge's stop: latched at the controller's STOPPED, at the loss of the
 controller's session, at a fault; released, with ``resume = "auto"``, by a RUNNING status of the
 bound controller after the latch, and with ``resume = "on_request"`` only when an operator's
-resume also came after the latch (a restarted controller never moves the arm by itself).
+resume also came after the latch (a restarted controller never moves the arm by itself). An
+operator's stop is released only after an operator's resume, whatever ``resume`` says: the
+controller's RUNNING sent before it heard of the stop must not undo it.
 
 Times are nanoseconds on the bridge's clock; nothing here reads a clock.
 """
@@ -120,6 +122,7 @@ class Latch:
         self.since_ns = 0
         self.count = 0
         self.resume_requested_ns: int | None = None
+        self.operator_stop_ns: int | None = None  # the latest operator's stop while latched
 
     def latch(self, reason: LatchReason, now_ns: int) -> bool:
         """Latch (True if it was not latched before). A latched stop keeps its first reason but a
@@ -130,6 +133,8 @@ class Latch:
             self.count += 1
         self.latched = True
         self.since_ns = now_ns
+        if reason is LatchReason.OPERATOR:
+            self.operator_stop_ns = now_ns
         return not was
 
     def request_resume(self, now_ns: int) -> None:
@@ -139,10 +144,11 @@ class Latch:
         """Why a RUNNING status would not release the latch now (None: it would)."""
         if not self.latched:
             return None
-        if self.resume == "on_request" and (
-            self.resume_requested_ns is None or self.resume_requested_ns < self.since_ns
-        ):
+        resumed = self.resume_requested_ns
+        if self.resume == "on_request" and (resumed is None or resumed < self.since_ns):
             return f"latched ({self.reason}): waiting for a resume request (vbt resume)"
+        if self.operator_stop_ns is not None and (resumed is None or resumed < self.operator_stop_ns):
+            return f"latched ({self.reason}): an operator's stop, waiting for a resume request (vbt resume)"
         return None
 
     def on_running(self, stamp_ns: int) -> bool:
@@ -150,5 +156,5 @@ class Latch:
         status is newer than the latch and nothing blocks (True if released)."""
         if not self.latched or stamp_ns <= self.since_ns or self.blocker() is not None:
             return False
-        self.latched, self.reason = False, None
+        self.latched, self.reason, self.operator_stop_ns = False, None, None
         return True

@@ -67,6 +67,28 @@ def test_on_request_only_a_resume_after_the_latch_then_running_releases() -> Non
     assert latch.count == 1
 
 
+def test_an_operators_stop_waits_for_an_operators_resume_even_with_auto() -> None:
+    latch = Latch("auto")
+    assert latch.latch(LatchReason.OPERATOR, NOW)
+    # The controller's RUNNING, sent before the stop reached it but arriving after the latch:
+    # with auto it would release a controller's stop; an operator's holds.
+    assert not latch.on_running(NOW + 1) and latch.latched
+    assert "operator" in (latch.blocker() or "")
+    latch.latch(LatchReason.SAFETY_STOP, NOW + 2)  # then the controller's STOPPED (operator)
+    assert not latch.on_running(NOW + 3)
+    latch.request_resume(NOW + 4)
+    assert latch.on_running(NOW + 5) and not latch.latched
+    # Released: a later controller's stop is released by its RUNNING again, as auto says.
+    assert latch.latch(LatchReason.SAFETY_STOP, NOW + 6)
+    assert latch.on_running(NOW + 7)
+    # An operator's stop on a stop already latched for another reason holds it too.
+    assert latch.latch(LatchReason.SAFETY_STOP, NOW + 8)
+    assert not latch.latch(LatchReason.OPERATOR, NOW + 9)
+    assert not latch.on_running(NOW + 10)
+    latch.request_resume(NOW + 11)
+    assert latch.on_running(NOW + 12)
+
+
 def test_auto_releases_on_a_running_newer_than_the_latch() -> None:
     latch = Latch("auto")
     assert latch.latch(LatchReason.SAFETY_STOP, NOW)
