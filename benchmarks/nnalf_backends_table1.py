@@ -1,9 +1,11 @@
 """Table I's NNaLF row through each inference backend on one dataset: torch fp32 (the reference),
 ONNX Runtime fp32 and int8, the same frames and line fit (``vbt eval-extractors --backend B
 --precision P`` for each, one thread). Prints one JSON line (each backend's overall and
-multi-contact figures, their change against torch fp32, machine info); ``--write`` also writes
-the table into docs/perception.md ("nnalf-backends-table1" section). Run:
-``nice .venv/bin/python benchmarks/nnalf_backends_table1.py --dataset DIR [--out DIR] [--write]``,
+multi-contact figures, their change against the shipped default's torch fp32, machine info);
+``--weights NAME ...`` runs the rows of more checkpoints (a shipped one's name or a
+file) after the default's. ``--write`` also writes the table into docs/perception.md
+("nnalf-backends-table1" section). Run: ``nice .venv/bin/python
+benchmarks/nnalf_backends_table1.py --dataset DIR [--weights NAME ...] [--out DIR] [--write]``,
 DIR from ``vbt dataset make --split test --seed S`` (a seed other than the published table's 1).
 """
 
@@ -25,17 +27,25 @@ BACKENDS = (("torch", "fp32"), ("onnxruntime", "fp32"), ("onnxruntime", "int8"))
 KEYS = ("position_rmse_px", "orientation_rmse_rad", "discrepancy_pct")
 
 
-def run(dataset: Path, out: Path) -> dict[str, Any]:
+def run(dataset: Path, out: Path, weights: list[str] | None = None) -> dict[str, Any]:
     report: dict[str, Any] = {}
-    for backend, precision in BACKENDS:
-        name = f"{backend}-{precision}"
-        table, reasons = evaluate_extractors(
-            dataset, out / name, ["nnalf"], progress=False, threads=1, backend=backend, precision=precision
-        )
-        if reasons:
-            print(f"nnalf_backends_table1: {name}: {reasons['nnalf']}", file=sys.stderr)
-            continue
-        report[name] = {subset: table[subset]["nnalf"] for subset in ("all", "multi_contact")}
+    for checkpoint in [None, *(weights or [])]:
+        for backend, precision in BACKENDS:
+            name = f"{backend}-{precision}" if checkpoint is None else f"{checkpoint}: {backend}-{precision}"
+            table, reasons = evaluate_extractors(
+                dataset,
+                out / name.replace(": ", "-").replace("/", "_"),
+                ["nnalf"],
+                progress=False,
+                threads=1,
+                backend=backend,
+                precision=precision,
+                weights=checkpoint,
+            )
+            if reasons:
+                print(f"nnalf_backends_table1: {name}: {reasons['nnalf']}", file=sys.stderr)
+                continue
+            report[name] = {subset: table[subset]["nnalf"] for subset in ("all", "multi_contact")}
     base = report.get("torch-fp32")
     if base is not None:
         for r in report.values():
@@ -53,7 +63,7 @@ def markdown(report: dict[str, Any], dataset: Path) -> str:
         "",
         "| backend | position RMSE [px] | orientation RMSE [rad] | discrepancy [%] "
         "| multi-contact position [px] / orientation [rad] "
-        "| change against torch fp32 (position, orientation, discrepancy) |",
+        "| change against the default's torch fp32 (position, orientation, discrepancy) |",
         "|---|---|---|---|---|---|",
     ]
     for name, r in report.items():
@@ -71,11 +81,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", required=True, help="a `vbt dataset make` folder")
     parser.add_argument("--out", default=None, help="where each backend's eval-extractors output goes")
+    parser.add_argument(
+        "--weights", nargs="*", default=[], help="more checkpoints (a shipped one's name or a file)"
+    )
     parser.add_argument("--write", action="store_true", help=f"write the table into {DOC}")
     args = parser.parse_args()
     dataset = Path(args.dataset)
     with tempfile.TemporaryDirectory() as tmp:
-        report = run(dataset, Path(args.out) if args.out else Path(tmp))
+        report = run(dataset, Path(args.out) if args.out else Path(tmp), args.weights)
     print(json.dumps({"backends": report, "dataset": str(dataset), "machine": machine_info()}))
     if args.write:
         command = " ".join(["python", f"benchmarks/{Path(__file__).name}", *sys.argv[1:]])

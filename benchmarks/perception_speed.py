@@ -33,7 +33,7 @@ from services.tools.provenance import machine_info, write_section
 from shared.perception.dataset import make_sample
 from shared.perception.extractors import make_extractor, normalise_depth
 from shared.perception.lines import line_to_features
-from shared.perception.nnalf import DEFAULT_WEIGHTS
+from shared.perception.nnalf import DEFAULT_WEIGHTS, resolve_weights
 from shared.perception.nnalf_extractor import NnalfExtractor, make_nnalf_extractor
 from shared.perception.render import RidgeProfile, TactileRenderer, ridge_depth_map
 from shared.tactile_model import SensorIntrinsics, TactileModel
@@ -184,7 +184,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=400)
     parser.add_argument("--render-frames", type=int, default=100)
     parser.add_argument(
-        "--weights", nargs="*", default=[], help="more NNaLF checkpoints to time (e.g. a smaller network)"
+        "--weights",
+        nargs="*",
+        default=[],
+        help="more NNaLF checkpoints to time (a shipped one's name or a file)",
     )
     parser.add_argument("--write", action="store_true", help=f"write the table into {DOC}")
     args = parser.parse_args()
@@ -193,7 +196,7 @@ def main() -> None:
     fps = render_fps(args.render_frames)
     model = TactileModel()
     samples = [make_sample(SEED, i, "train", model) for i in range(args.frames)]
-    extractors = nnalf_backends([DEFAULT_WEIGHTS, *(Path(w) for w in args.weights)])
+    extractors = nnalf_backends([DEFAULT_WEIGHTS, *(resolve_weights(w) for w in args.weights)])
     report: dict[str, Any] = {
         "nnalf": time_nnalf(extractors, samples, model, args.repeats),
         "classical": time_classical(samples, model, max(50, args.repeats // 4)),

@@ -32,6 +32,7 @@ import numpy as np
 from services.tools.perception_cli import extract_rgb_image, load_colour_model, read_rgb
 from shared.perception.extractors import Extractor, make_extractor
 from shared.perception.lines import ContourLine, orientation_error_rad, position_error_px
+from shared.perception.nnalf import resolve_weights
 from shared.tactile_model import TactileModel
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,7 +131,12 @@ def _fmt(value: float | None, digits: int) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    parser.add_argument("--weights", nargs="+", default=[], help="NNaLF checkpoints to add as rows")
+    parser.add_argument(
+        "--weights",
+        nargs="+",
+        default=[],
+        help="NNaLF checkpoints to add as rows (a shipped one's name or a file)",
+    )
     parser.add_argument("--data", type=Path, default=DATA, help="frames, background.png and labels.json")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for NNaLF (default 1)")
     parser.add_argument("--figure", type=Path, default=None, help="write the overlays to this PNG")
@@ -143,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in (*labels, "background.png"):
             read_rgb(args.data / name)
         for w in args.weights:
-            if not Path(w).is_file():
+            if not resolve_weights(w).is_file():
                 raise ValueError(f"no checkpoint at {w}")
     except ValueError as error:
         print(f"real_frames: {error}", file=sys.stderr)

@@ -68,7 +68,8 @@ class SegmenterConfig(NodeConfig):
     backend: Literal["auto", "torch", "onnxruntime"] = "auto"
     precision: Literal["fp32", "int8"] = "fp32"
     threads: int | None = Field(None, ge=1, le=256)  # torch's (NNaLF) and OpenCV's threads; None: as they are
-    weights: str | None = None  # an NNaLF checkpoint (None: the shipped one)
+    # NNaLF's checkpoint: a shipped one by name ("nnalf") or a file (None: "nnalf")
+    weights: str | None = None
     background: str | None = None  # a no-contact PNG, for depth from RGB when frames carry no depth
     # The measurement noise the covariance reports: the paper's Table I NNaLF figures.
     position_noise_px: float = Field(10.4, gt=0.0)

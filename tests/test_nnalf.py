@@ -25,12 +25,14 @@ from shared.perception.extractors import EXTRACTORS, Extractor, make_extractor
 from shared.perception.lines import ContourLine, orientation_error_rad, position_error_px
 from shared.perception.nnalf import (
     DEFAULT_WEIGHTS,
+    SHIPPED_WEIGHTS,
     NnalfConfig,
     PerImageNormalise,
     ResNet18Encoder,
     UNetPlusPlus,
     line_from_probability,
     load_segmenter,
+    resolve_weights,
     save_segmenter,
 )
 from shared.perception.nnalf_extractor import NnalfExtractor, Segmenter, make_nnalf_extractor
@@ -316,9 +318,21 @@ def test_register_adds_the_vbt_command() -> None:
 # --- the shipped checkpoint --------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def nnalf() -> NnalfExtractor:
-    return make_nnalf_extractor()
+@pytest.fixture(scope="module", params=sorted(SHIPPED_WEIGHTS))
+def nnalf(request: pytest.FixtureRequest) -> NnalfExtractor:
+    """Each shipped checkpoint, by its name: the checks below hold for every one."""
+    return make_nnalf_extractor(weights=request.param)
+
+
+def test_shipped_checkpoints_by_name(tmp_path: Path) -> None:
+    assert resolve_weights(None) == DEFAULT_WEIGHTS == resolve_weights("nnalf")
+    for name, path in SHIPPED_WEIGHTS.items():
+        assert resolve_weights(name) == path and path.is_file(), name
+        assert path.stat().st_size < 30e6, name
+    other = tmp_path / "mine.pt"
+    assert resolve_weights(str(other)) == other and resolve_weights(other) == other
+    with pytest.raises(ValueError, match=r"no NNaLF checkpoint at .*mine\.pt"):
+        make_nnalf_extractor(weights=str(other))  # not there: a clear error, naming the file
 
 
 def _rendered_ridge() -> tuple[np.ndarray, np.ndarray, ContourLine]:

@@ -18,7 +18,7 @@ import torch
 from shared.perception import nnalf_onnx
 from shared.perception.dataset import make_sample
 from shared.perception.lines import orientation_error_rad
-from shared.perception.nnalf import DEFAULT_WEIGHTS, load_segmenter
+from shared.perception.nnalf import DEFAULT_WEIGHTS, SHIPPED_WEIGHTS, load_segmenter
 from shared.perception.nnalf_extractor import Segmenter, make_nnalf_extractor, resolve_backend
 from shared.tactile_model import TactileModel
 
@@ -78,12 +78,26 @@ def test_onnxruntime_gives_torchs_probabilities_and_lines(
     assert contacts >= 8  # the real frames and most rendered ones have a contour
 
 
+@pytest.mark.parametrize("name", sorted(SHIPPED_WEIGHTS))
+def test_each_shipped_int8_model_ships_beside_its_checkpoint_and_finds_its_lines(
+    cache: Path, frames: list[np.ndarray], name: str
+) -> None:
+    int8 = make_nnalf_extractor(weights=name, backend="onnxruntime", precision="int8", threads=1)
+    # Written by python -m shared.perception.nnalf_onnx --weights CKPT: none is made here.
+    checkpoint = SHIPPED_WEIGHTS[name]
+    assert int8.segmenter.path == checkpoint.with_name(f"{checkpoint.stem}-int8.onnx")
+    fp32 = make_nnalf_extractor(weights=name, backend="onnxruntime", threads=1)
+    for rgb in frames:
+        a, b = fp32.extract_rgb(rgb), int8.extract_rgb(rgb)
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            assert orientation_error_rad(a, b) < 0.03
+            assert a.distance_px(b.center_px[None])[0] < 2.0
+
+
 def test_int8_model_finds_the_same_lines(cache: Path, frames: list[np.ndarray], tmp_path: Path) -> None:
-    int8 = make_nnalf_extractor(backend="onnxruntime", precision="int8", threads=1)
-    # The shipped checkpoint's int8 model ships beside it (python -m shared.perception.nnalf_onnx).
-    assert int8.segmenter.path == DEFAULT_WEIGHTS.with_name("nnalf-int8.onnx")
     fp32 = make_nnalf_extractor(backend="onnxruntime", threads=1)
-    # And the quantization itself, from the export (12 calibration frames here).
+    # The quantization itself, from the export (12 calibration frames here).
     ckpt = tmp_path / "copy.pt"
     ckpt.write_bytes(DEFAULT_WEIGHTS.read_bytes())
     made = nnalf_onnx.onnx_model_path(ckpt, "int8")
@@ -95,12 +109,6 @@ def test_int8_model_finds_the_same_lines(cache: Path, frames: list[np.ndarray], 
         assert (a is None) == (b is None)
         if a is not None and b is not None:
             assert orientation_error_rad(a, b) < 0.03
-    for rgb in frames:
-        a, b = fp32.extract_rgb(rgb), int8.extract_rgb(rgb)
-        assert (a is None) == (b is None)
-        if a is not None and b is not None:
-            assert orientation_error_rad(a, b) < 0.03
-            assert a.distance_px(b.center_px[None])[0] < 2.0
 
 
 def test_exports_are_cached_by_digest_and_stale_ones_redone(cache: Path, tmp_path: Path) -> None:

@@ -159,6 +159,15 @@ def test_extract_finds_the_tilted_crest_of_edge_30(method: str, capsys: pytest.C
     assert orientation_error_rad(line, ContourLine([0.0, 0.0], 1.615)) < 0.06
 
 
+def test_extract_takes_nnalf_weights_only(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    image = str(REAL_DIR / "edge_40_unlabeled.png")
+    assert run(["extract", "--method", "ealf", "--weights", "nnalf", image]) == 2
+    assert "--weights are NNaLF's" in capsys.readouterr().err
+    missing = tmp_path / "none.pt"
+    assert run(["extract", "--method", "nnalf", "--weights", str(missing), image]) == 2
+    assert str(missing) in capsys.readouterr().err
+
+
 def test_extract_nnalf_says_when_it_is_not_available(capsys: pytest.CaptureFixture[str]) -> None:
     try:
         make_extractor("nnalf")

@@ -77,6 +77,7 @@ from shared.tactile_model import FEATURE_NAMES, SensorIntrinsics, TactileModel
 
 METHODS = ("nnalf", "ealf", "eaef", "caef")
 COLOUR_MODEL_PATH = Path(shared.perception.__file__).parent / "data" / "colour_to_gradient.npz"
+WEIGHTS_HELP = "NNaLF's checkpoint: a shipped one by name (nnalf) or a file (default: nnalf)"
 DEFAULT_TEST_SEED = 1  # `dataset make --split test` without --seed: another seed than train's 0
 TABLE_KEYS = (
     "position_rmse_px",
@@ -181,14 +182,22 @@ def read_rgb(path: str | Path, intrinsics: SensorIntrinsics | None = None) -> np
 
 
 def _load_extractor(
-    method: str, threads: int | None = None, backend: str = "auto", precision: str = "fp32"
+    method: str,
+    threads: int | None = None,
+    backend: str = "auto",
+    precision: str = "fp32",
+    weights: str | None = None,
 ) -> tuple[Extractor | None, str]:
     """The extractor of ``method`` and "" or None and why it is not available."""
+    if method != "nnalf" and weights is not None:
+        return None, f"{method}: --weights are NNaLF's"
     options: dict[str, Any] = {}
     if method == "nnalf" and threads is not None:
         options["threads"] = threads
     if method == "nnalf" and (backend != "auto" or precision != "fp32"):
         options.update(backend=backend, precision=precision)
+    if weights is not None:
+        options["weights"] = weights
     try:
         return make_extractor(method, **options), ""
     except Exception as error:  # any failure to build it (unregistered, weights missing) means unavailable
@@ -371,7 +380,7 @@ def _format_result(result: dict[str, Any]) -> str:
 
 
 def cmd_extract(args: argparse.Namespace) -> int:
-    extractor, why = _load_extractor(args.method, None, args.backend, args.precision)
+    extractor, why = _load_extractor(args.method, None, args.backend, args.precision, args.weights)
     if extractor is None:
         print(f"vbt extract: {why}", file=sys.stderr)
         return 2
@@ -502,18 +511,19 @@ def evaluate_extractors(
     threads: int | None = None,
     backend: str = "auto",
     precision: str = "fp32",
+    weights: str | None = None,
 ) -> tuple[dict[str, Any], dict[str, str]]:
     """Run the methods over a dataset and write table.json, table.md, details.json, per_frame.csv
     and the box plots (figure7.png, figure7_multi_contact.png); returns the table and the reasons
     of the methods that were not available. ``threads``: NNaLF's torch threads (process-wide; None
-    leaves torch's default)."""
+    leaves torch's default); ``weights``: NNaLF's checkpoint (a shipped one's name or a file)."""
     reader = DatasetReader(dataset)
     if len(reader) == 0:
         raise ValueError(f"{dataset}: the dataset has no samples")
     extractors: dict[str, Extractor] = {}
     reasons: dict[str, str] = {}
     for m in methods:
-        ex, why = _load_extractor(m, threads, backend, precision)
+        ex, why = _load_extractor(m, threads, backend, precision, weights if m == "nnalf" else None)
         if ex is None:
             reasons[m] = why
         else:
@@ -614,6 +624,7 @@ def cmd_eval_extractors(args: argparse.Namespace) -> int:
             args.threads,
             getattr(args, "backend", "auto"),
             getattr(args, "precision", "fp32"),
+            getattr(args, "weights", None),
         )
     except ValueError as error:
         print(f"vbt eval-extractors: {error}", file=sys.stderr)
@@ -689,6 +700,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     extract.add_argument(
         "--precision", choices=("fp32", "int8"), default="fp32", help="NNaLF's ONNX Runtime precision"
     )
+    extract.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     extract.add_argument("images", nargs="+", help="tactile images, 320 x 240 RGB")
     extract.set_defaults(func=cmd_extract)
 
@@ -708,5 +720,6 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     evaluate.add_argument(
         "--precision", choices=("fp32", "int8"), default="fp32", help="NNaLF's ONNX Runtime precision"
     )
+    evaluate.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     evaluate.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluate.set_defaults(func=cmd_eval_extractors)

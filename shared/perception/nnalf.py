@@ -67,7 +67,10 @@ SENSOR_SIZE = (320, 240)  # (width, height) of the sensor's image [px]
 HIGHPASS_SIGMA_FULLRES_PX = 25.0  # [px of the 320 x 240 image] the background estimate's scale
 CHECKPOINT_FORMAT = "vbt-nnalf-segmenter"
 CHECKPOINT_VERSION = 1
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "nnalf.pt"
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "nnalf.pt"
+# The checkpoints that ship, by name (weights/README.md): a config or command may name one.
+SHIPPED_WEIGHTS = {"nnalf": DEFAULT_WEIGHTS}
 
 InferenceMode = Literal["eager", "trace"]
 Precision = Literal["fp32", "bf16"]
@@ -81,6 +84,16 @@ MIN_MASS_SHARE = 0.25  # a region with less of the largest one's probability mas
 # [sensor px] segmented pieces at most this far apart count as one region: the crest band of a
 # sharp corner breaks at its vertex (chosen on the rendered validation split, see the weights' README)
 JOIN_GAP_PX = 25.0
+
+
+def resolve_weights(weights: str | Path | None) -> Path:
+    """The checkpoint file ``weights`` names: None the shipped default, a name of
+    :data:`SHIPPED_WEIGHTS` that checkpoint, anything else a path."""
+    if weights is None:
+        return DEFAULT_WEIGHTS
+    if isinstance(weights, str) and weights in SHIPPED_WEIGHTS:
+        return SHIPPED_WEIGHTS[weights]
+    return Path(weights)
 
 
 # --- configuration -------------------------------------------------------------------------------

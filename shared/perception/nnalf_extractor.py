@@ -19,7 +19,6 @@ import torch
 
 from shared.perception.lines import ContourLine, line_to_features
 from shared.perception.nnalf import (
-    DEFAULT_WEIGHTS,
     JOIN_GAP_PX,
     Backend,
     Device,
@@ -34,6 +33,7 @@ from shared.perception.nnalf import (
     load_segmenter,
     resize_rgb,
     resolve_device,
+    resolve_weights,
     to_tensor,
 )
 from shared.perception.nnalf_onnx import OnnxSegmenter
@@ -190,7 +190,8 @@ def make_nnalf_extractor(
     join_gap_px: float = JOIN_GAP_PX,
     backend: Backend = "auto",
 ) -> NnalfExtractor:
-    """The registry's factory: the shipped checkpoint (or ``weights``) as an extractor.
+    """The registry's factory: the shipped checkpoint (or ``weights``: a shipped one's name, or a
+    checkpoint file, see :func:`~shared.perception.nnalf.resolve_weights`) as an extractor.
 
     ``threads``: if given, ``torch.set_num_threads`` (a process-wide setting, so only on request)
     and ONNX Runtime's session threads. ``backend`` (:func:`resolve_backend`): ONNX Runtime
@@ -204,7 +205,7 @@ def make_nnalf_extractor(
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
         torch.set_num_threads(int(threads))
-    path = DEFAULT_WEIGHTS if weights is None else weights
+    path = resolve_weights(weights)
     segmenter: Any
     if chosen == "onnxruntime":
         if precision not in ("fp32", "int8"):
