@@ -65,6 +65,9 @@ PER_FAULT_SHOWN = 24  # more faults than this: only those that went wrong are li
 SIGNALS = (signal.SIGKILL, signal.SIGSTOP)
 COMMANDS_KEPT = 8192  # the latest commands (a few minutes at 50 Hz), to match the bridge's answers
 INCARNATIONS_KEPT = 4  # commands kept per number: the latest controllers' (restarts count from 0)
+# A twist answers a command stamped at most this long before it (a later one of that number is
+# another controller's), so motion this soon after the watch's first command may answer an unseen one.
+COMMAND_LOOKBACK_NS = 10**9
 STALE_SLACK_S = 0.05  # the bridge's and the controller's clocks are one host's; a period's rounding
 
 
@@ -131,7 +134,7 @@ class Watch:
         up to the bridge's tolerance after (each process's clock is the wall clock read at its
         start, advanced by the monotonic clock: two of them may differ by a few milliseconds)."""
         for command in reversed(self.commands.get(seq, [])):
-            if -FUTURE_TOLERANCE_NS <= applied_ns - command.header.stamp_ns < 10**9:
+            if -FUTURE_TOLERANCE_NS <= applied_ns - command.header.stamp_ns < COMMAND_LOOKBACK_NS:
                 return command
         return None
 
@@ -162,7 +165,7 @@ class Watch:
                 command = self._command(seq, applied_ns)
                 if command is not None:
                     self._check(command)
-                elif self.first_command_ns is None or applied_ns < self.first_command_ns + 10**9:
+                elif (first := self.first_command_ns) is None or applied_ns < first + COMMAND_LOOKBACK_NS:
                     self.unchecked_at_start += 1  # its command came before the watch could see one
                 else:
                     offsets = [(c.header.stamp_ns - applied_ns) / 1e9 for c in self.commands.get(seq, [])]

@@ -69,7 +69,7 @@ CHECKPOINT_FORMAT = "vbt-nnalf-segmenter"
 CHECKPOINT_VERSION = 1
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "nnalf.pt"
-# The checkpoints that ship, by name (weights/README.md): a config or command may name one.
+# The checkpoints that ship in WEIGHTS_DIR, by the name a config or command may give instead of a path.
 SHIPPED_WEIGHTS = {"nnalf": DEFAULT_WEIGHTS}
 
 InferenceMode = Literal["eager", "trace"]
