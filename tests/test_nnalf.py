@@ -144,6 +144,23 @@ def test_normalisation_cancels_background_gain_and_vignetting() -> None:
     assert float(plain[0, 48, 20:108].mean()) > 0.5 and abs(float(plain[0, 10, 20:108].mean())) < 0.3
 
 
+@pytest.mark.parametrize(
+    ("h", "w", "pool", "sigma"), [(96, 128, 4, 10.0), (97, 130, 4, 7.0), (50, 61, 3, 2.0), (40, 40, 1, 3.0)]
+)
+def test_normalisation_in_numpy_is_torchs(h: int, w: int, pool: int, sigma: float) -> None:
+    # What ONNX Runtime's segmenter feeds its network: sizes the pool does not divide, and none.
+    norm = PerImageNormalise(sigma_px=sigma, scale=8.0, pool=pool)
+    img = np.random.default_rng(h).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    img[:5] = 0  # the darkest level too
+    with torch.no_grad():
+        reference = norm(torch.from_numpy(img).permute(2, 0, 1)[None].float())[0].numpy()
+    got = norm.numpy(img)
+    assert got.dtype == np.float32 and got.shape == (3, h, w) and got.flags.c_contiguous
+    np.testing.assert_allclose(got, reference, rtol=0.0, atol=1e-4)
+    with pytest.raises(ValueError, match="uint8"):
+        norm.numpy(img.astype(np.float32))
+
+
 # --- line from probabilities -------------------------------------------------------------------------
 
 

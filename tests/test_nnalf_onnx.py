@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from shared.perception import nnalf_onnx
+from shared.perception import nnalf_onnx, qdq_rewrites
 from shared.perception.dataset import make_sample
 from shared.perception.lines import orientation_error_rad
 from shared.perception.nnalf import DEFAULT_WEIGHTS, SHIPPED_WEIGHTS, load_segmenter
@@ -167,3 +167,86 @@ def test_the_segmenter_service_takes_the_backend(cache: Path) -> None:
             SegmenterConfig(method="ealf", **bad)
     with pytest.raises(ValidationError):
         SegmenterConfig(method="nnalf", backend="tensorrt")  # type: ignore[arg-type]
+
+
+def _qdq_model(op: str, out_scale: float) -> object:
+    """x -> quantize (scale 0.05) -> dequantize -> ``op`` -> quantize (out_scale) -> dequantize:
+    a MaxPool 3x3/2, or a nearest-neighbour Resize to twice the size."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    consts = [
+        numpy_helper.from_array(np.array(0.05, np.float32), "s_in"),
+        numpy_helper.from_array(np.array(out_scale, np.float32), "s_out"),
+        numpy_helper.from_array(np.array(3, np.uint8), "z_in"),
+        numpy_helper.from_array(np.array(3, np.uint8), "z_out"),
+        numpy_helper.from_array(np.array([1, 8, 24, 32], np.int64), "sizes"),
+    ]
+    if op == "MaxPool":
+        middle = helper.make_node("MaxPool", ["xd"], ["p"], kernel_shape=[3, 3], strides=[2, 2], pads=[1] * 4)
+    else:
+        mode = {"mode": "nearest", "coordinate_transformation_mode": "asymmetric"}
+        middle = helper.make_node("Resize", ["xd", "", "", "sizes"], ["p"], **mode)
+    nodes = [
+        helper.make_node("QuantizeLinear", ["x", "s_in", "z_in"], ["xq"]),
+        helper.make_node("DequantizeLinear", ["xq", "s_in", "z_in"], ["xd"]),
+        middle,
+        helper.make_node("QuantizeLinear", ["p", "s_out", "z_out"], ["pq"]),
+        helper.make_node("DequantizeLinear", ["pq", "s_out", "z_out"], ["y"]),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "qdq",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 8, 12, 16])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+        consts,
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+@pytest.mark.parametrize("op", ["MaxPool", "Resize"])
+def test_int8_rewrites_keep_the_outputs_bit_for_bit(op: str) -> None:
+    import onnx
+    import onnxruntime as ort
+
+    x = np.random.default_rng(3).normal(0.0, 4.0, (1, 8, 12, 16)).astype(np.float32)
+
+    def run(model: object) -> np.ndarray:
+        session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])  # type: ignore[attr-defined]
+        return session.run(None, {"x": x})[0]
+
+    def rewrite(model: object) -> int:
+        if op == "MaxPool":
+            return qdq_rewrites.pool_before_quantizing(model.graph)  # type: ignore[attr-defined]
+        return qdq_rewrites.upsample_per_plane(model)
+
+    model = _qdq_model(op, 0.05)
+    before = run(model)
+    rewired = onnx.ModelProto()
+    rewired.CopyFrom(model)  # type: ignore[arg-type]
+    assert rewrite(rewired) == 1
+    kinds = [n.op_type for n in rewired.graph.node]
+    if op == "MaxPool":  # the pool reads the fp32 input itself
+        assert next(n for n in rewired.graph.node if n.op_type == "MaxPool").input[0] == "x"
+    else:  # the resize reads the uint8 map, one plane per channel
+        assert kinds == ["QuantizeLinear", "Reshape", "Resize", "Reshape", "DequantizeLinear"]
+    y = run(rewired)
+    assert y.shape == before.shape
+    np.testing.assert_array_equal(y, before)
+    # Another scale after it: not the same numbers, so it stays.
+    assert rewrite(_qdq_model(op, 0.07)) == 0
+
+
+def test_shipped_int8_models_are_rewritten() -> None:
+    import onnx
+
+    for checkpoint in SHIPPED_WEIGHTS.values():
+        shipped = onnx.load(str(checkpoint.with_name(f"{checkpoint.stem}-int8.onnx")))
+        producer = {o: n.op_type for n in shipped.graph.node for o in n.output}
+        pools = [n for n in shipped.graph.node if n.op_type == "MaxPool"]
+        assert pools and all(producer.get(n.input[0]) != "DequantizeLinear" for n in pools)
+        nearest = [
+            n
+            for n in shipped.graph.node
+            if n.op_type == "Resize" and any(a.name == "mode" and a.s == b"nearest" for a in n.attribute)
+        ]
+        assert nearest and all(producer.get(n.input[0]) == "Reshape" for n in nearest)

@@ -157,6 +157,9 @@ def _channels(base: int, width: float) -> int:
 # --- input normalisation -------------------------------------------------------------------------
 
 
+_LOG1P_U8 = np.log(np.arange(256, dtype=np.float32) + np.float32(1.0)).astype(np.float32)
+
+
 def _gaussian_taps(sigma: float) -> torch.Tensor:
     radius = max(1, math.ceil(3.0 * sigma))
     x = torch.arange(-radius, radius + 1, dtype=torch.float32)
@@ -182,6 +185,7 @@ class PerImageNormalise(nn.Module):
         self.radius = (taps.numel() - 1) // 2
         self.register_buffer("taps_x", taps.view(1, 1, 1, -1).repeat(3, 1, 1, 1), persistent=False)
         self.register_buffer("taps_y", taps.view(1, 1, -1, 1).repeat(3, 1, 1, 1), persistent=False)
+        self._taps_np = taps.numpy().astype(np.float32)
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         # Always fp32: a log ratio of a few percent is below bf16's resolution at log(255).
@@ -200,6 +204,30 @@ class PerImageNormalise(nn.Module):
         if self.pool > 1:
             low = F.interpolate(low, size=x.shape[-2:], mode="bilinear", align_corners=False)
         return (x - low) * self.scale
+
+    def numpy(self, rgb: np.ndarray) -> np.ndarray:
+        """The same map of one (h, w, 3) uint8 frame with numpy and OpenCV, (3, h, w) float32 (to
+        float32 rounding): how ONNX Runtime's segmenter feeds its network, where the graph's own
+        log, pool and resize took three times as long."""
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"rgb must be (h, w, 3) uint8, got {rgb.dtype} {rgb.shape}")
+        h, w = rgb.shape[:2]
+        x = cv2.LUT(np.ascontiguousarray(rgb), _LOG1P_U8)  # log(I + 1) of each 8-bit level
+        low = x
+        k = self.pool
+        if k > 1 and h % k == 0 and w % k == 0:  # whole windows: area resampling is their mean
+            low = cv2.resize(x, (w // k, h // k), interpolation=cv2.INTER_AREA)
+        elif k > 1:  # avg_pool2d with ceil_mode: a window cut by the edge averages what it covers
+            rows, cols = np.arange(0, h, k), np.arange(0, w, k)
+            sums = np.add.reduceat(np.add.reduceat(x, rows, axis=0), cols, axis=1)
+            counts = np.minimum(k, h - rows)[:, None] * np.minimum(k, w - cols)[None, :]
+            low = (sums / counts[..., None]).astype(np.float32)
+        taps = self._taps_np
+        low = cv2.sepFilter2D(low, cv2.CV_32F, taps, taps, borderType=cv2.BORDER_REPLICATE)
+        if self.pool > 1:  # OpenCV's linear resize has half-pixel centres and clamps, as torch's
+            low = cv2.resize(low, (w, h), interpolation=cv2.INTER_LINEAR)
+        out = (x - low) * np.float32(self.scale)
+        return np.ascontiguousarray(out.transpose(2, 0, 1))
 
 
 # --- encoder -------------------------------------------------------------------------------------
@@ -298,8 +326,7 @@ class UNetPlusPlus(nn.Module):
     def __init__(self, config: NnalfConfig | None = None) -> None:
         super().__init__()
         self.config = cfg = config or NnalfConfig()
-        w_in, _ = cfg.input_size
-        self.normalise = PerImageNormalise(cfg.highpass_sigma_px * w_in / SENSOR_SIZE[0], cfg.log_scale)
+        self.normalise = self.normaliser(cfg)
         self.encoder = ResNet18Encoder(cfg.width)
         enc = self.encoder.out_channels
         dec = cfg.decoder_channels
@@ -326,8 +353,17 @@ class UNetPlusPlus(nn.Module):
         assert isinstance(head, nn.Conv2d) and head.bias is not None
         nn.init.constant_(head.bias, -2.0)
 
+    @staticmethod
+    def normaliser(config: NnalfConfig) -> PerImageNormalise:
+        """The fixed input normalisation of a network of ``config`` (it has no weights)."""
+        w_in, _ = config.input_size
+        return PerImageNormalise(config.highpass_sigma_px * w_in / SENSOR_SIZE[0], config.log_scale)
+
     def forward(self, rgb: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
-        x = self.normalise(rgb)
+        return self.trunk(self.normalise(rgb))
+
+    def trunk(self, x: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
+        """The network after its fixed input normalisation: :class:`PerImageNormalise`'s map in."""
         feats = self.encoder(x)
         grid: dict[tuple[int, int], torch.Tensor] = {(i, 0): f for i, f in enumerate(feats)}
         for j in range(1, self.DEPTH + 1):
@@ -335,7 +371,7 @@ class UNetPlusPlus(nn.Module):
                 same = [grid[(i, k)] for k in range(j)]
                 up = _up(grid[(i + 1, j - 1)], same[0])
                 grid[(i, j)] = self.nodes[f"x_{i}_{j}"](torch.cat([*same, up], dim=1))
-        size = rgb.shape[-2:]
+        size = x.shape[-2:]
         top = F.interpolate(grid[(0, self.DEPTH)], size=size, mode="bilinear", align_corners=False)
         logits = self.final(top)
         if self.training and self.aux_heads is not None:

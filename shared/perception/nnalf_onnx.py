@@ -1,8 +1,11 @@
 """NNaLF's network on ONNX Runtime: the same segmenter interface as the torch reference.
 
 :class:`OnnxSegmenter` has :class:`~shared.perception.nnalf_extractor.Segmenter`'s ``probabilities(rgb)``,
-``config`` and ``device``: the frame is area-resized to the input size exactly as for torch, the
-network (its fixed input normalisation included) runs on ONNX Runtime's CPU provider, and the
+``config`` and ``device``: the frame is area-resized to the input size exactly as for torch, its
+fixed input normalisation is computed with numpy and OpenCV (:meth:`PerImageNormalise.numpy
+<shared.perception.nnalf.PerImageNormalise.numpy>`, torch's map to float32 rounding, in a third
+of the time ONNX Runtime's ops took), the network after it (:meth:`UNetPlusPlus.trunk
+<shared.perception.nnalf.UNetPlusPlus.trunk>`) runs on ONNX Runtime's CPU provider, and the
 logits become probabilities in numpy. Torch stays the reference (training, checkpoints, CUDA):
 the ONNX model is an export of a torch checkpoint, and ``tests/test_nnalf_onnx.py`` holds its
 probabilities to torch's.
@@ -13,7 +16,8 @@ Where the model comes from (nothing is downloaded): a ``<checkpoint>.onnx`` besi
 under that digest (a changed checkpoint gets a new file, a stale one is never used).
 ``precision="int8"``: the fp32 model statically quantized (QDQ, per-channel int8 weights, uint8
 activations, calibrated on rendered frames of :data:`CALIBRATION_SEED`), likewise cached; the
-input normalisation stays fp32 (a log ratio of a few percent does not survive 8 bits).
+input normalisation and the first convolution stay fp32 (a log ratio of a few percent does not
+survive 8 bits), and the max pool reads the fp32 map (:func:`pool_before_quantizing`).
 """
 
 from __future__ import annotations
@@ -37,12 +41,13 @@ from shared.perception.nnalf import (
     load_segmenter,
     resize_rgb,
 )
+from shared.perception.qdq_rewrites import pool_before_quantizing, upsample_per_plane
 from shared.tactile_model import TactileModel
 
 OnnxPrecision = Literal["fp32", "int8"]
-EXPORT_VERSION = 1  # bump when the export (opset, names, graph) changes: cached files are then redone
+EXPORT_VERSION = 2  # bump when the export (opset, names, graph) changes: cached files are then redone
 OPSET = 17
-INPUT_NAME = "rgb"  # (1, 3, h, w) float32 RGB in 8-bit levels, NCHW
+INPUT_NAME = "normalised"  # (1, 3, h, w) float32, NCHW: PerImageNormalise's map of the RGB frame
 OUTPUT_NAME = "logits"  # (1, 1, h, w) float32
 CALIBRATION_SEED = 424242  # rendered frames for int8 calibration: a seed no dataset command uses
 CALIBRATION_FRAMES = 48
@@ -104,6 +109,14 @@ def export_onnx(model: UNetPlusPlus, target: str | Path, digest: str) -> Path:
     import onnx
     import torch
 
+    class Trunk(torch.nn.Module):
+        def __init__(self, net: UNetPlusPlus) -> None:
+            super().__init__()
+            self.net = net
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.net.trunk(x)  # type: ignore[return-value]  (eval mode: one tensor)
+
     w, h = model.config.input_size
     example = torch.zeros(1, 3, h, w)
     buffer = io.BytesIO()
@@ -112,7 +125,7 @@ def export_onnx(model: UNetPlusPlus, target: str | Path, digest: str) -> Path:
         # both equally fast, but it takes 3 s where the other takes 14 s and needs onnxscript.
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            model.eval(),
+            Trunk(model.eval()),
             (example,),
             buffer,
             dynamo=False,
@@ -131,12 +144,14 @@ def export_onnx(model: UNetPlusPlus, target: str | Path, digest: str) -> Path:
 
 
 def _calibration_inputs(config: NnalfConfig, n: int) -> list[np.ndarray]:
-    """Rendered frames (the training distribution, wide domain) at the network's input, NCHW float32."""
+    """Rendered frames (the training distribution, wide domain) at the network's input: their
+    normalised maps, (1, 3, h, w) float32."""
     model = TactileModel()
+    normalise = UNetPlusPlus.normaliser(config)
     out = []
     for i in range(n):
         rgb = make_sample(CALIBRATION_SEED, i, "train", model, "wide").rgb
-        out.append(resize_rgb(rgb, config.input_size).transpose(2, 0, 1)[None].astype(np.float32))
+        out.append(normalise.numpy(resize_rgb(rgb, config.input_size))[None])
     return out
 
 
@@ -166,11 +181,9 @@ def quantize_int8(
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(fp32_path), str(pre))
         graph = onnx.load(str(pre)).graph
-        # The input normalisation: every node before the first convolution whose weights are learnt.
-        first_learnt = next(
-            i for i, n in enumerate(graph.node) if n.op_type == "Conv" and "encoder" in "".join(n.input)
-        )
-        keep_fp32 = [n.name for n in graph.node[:first_learnt]]
+        # The first convolution reads the normalised map in fp32 (and anything before it).
+        first_conv = next(i for i, n in enumerate(graph.node) if n.op_type == "Conv")
+        keep_fp32 = [n.name for n in graph.node[: first_conv + 1]]
         out = Path(tmp) / "int8.onnx"
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -185,6 +198,8 @@ def quantize_int8(
                 nodes_to_exclude=keep_fp32,
             )
         proto = onnx.load(str(out))
+        pool_before_quantizing(proto.graph)
+        upsample_per_plane(proto)
         del proto.metadata_props[:]
         for key, value in ((_DIGEST_KEY, digest), (_VERSION_KEY, str(EXPORT_VERSION))):
             entry = proto.metadata_props.add()
@@ -252,7 +267,8 @@ class OnnxSegmenter:
         shape = tuple(self._session.get_inputs()[0].shape)
         if shape != (1, 3, h, w):
             raise ValueError(f"{self.path}: input shape {shape}, the checkpoint's is {(1, 3, h, w)}")
-        self._input = np.empty((1, 3, h, w), np.float32)
+        self._normalise = UNetPlusPlus.normaliser(self.config)
+        self._input = np.zeros((1, 3, h, w), np.float32)
         for _ in range(2):  # the first runs allocate the arena
             self._session.run([OUTPUT_NAME], {INPUT_NAME: self._input})
 
@@ -264,8 +280,7 @@ class OnnxSegmenter:
 
     def probabilities(self, rgb: np.ndarray) -> np.ndarray:
         """Contact probabilities (h, w) float32 at the input size of one RGB frame."""
-        small = resize_rgb(rgb, self.config.input_size)
-        np.copyto(self._input[0], small.transpose(2, 0, 1), casting="unsafe")
+        self._input[0] = self._normalise.numpy(resize_rgb(rgb, self.config.input_size))
         logits = self._session.run([OUTPUT_NAME], {INPUT_NAME: self._input})[0][0, 0]
         return (0.5 + 0.5 * np.tanh(0.5 * logits)).astype(np.float32)  # the logistic, without overflow
 
