@@ -4,8 +4,10 @@ extractors, and of the simulated camera, on one CPU thread.
 NNaLF: each backend (torch traced fp32, the reference; ONNX Runtime fp32; ONNX Runtime int8; and
 those of any ``--weights`` checkpoint, e.g. a smaller network) times the whole frame, from the
 320 x 240 RGB frame to s1, s2, xi (resize, network, line fit, ``line_to_features`` with the depth
-label), and the network alone (``probabilities``). The backends take turns frame by frame, so a
-busy machine slows them alike: ``ratio`` is each median over the torch fp32 one of the same run.
+label), and the network alone (``probabilities``). The backends take turns a pass over the frames
+at a time (as a segmenter service runs one network; turns frame by frame would have each evict the
+others' weights from the cache), so a busy machine slows them alike: ``ratio`` is each median over
+the torch fp32 one of the same run.
 The classical extractors run on the normalised depth label. ``render_fps``: a straight edge at a
 random pose, its depth map and the rendered frame (``ridge_depth_map`` + ``TactileRenderer.render``),
 1 / the median frame. Frames: ``--frames`` labelled frames of the training distribution
@@ -94,7 +96,7 @@ def nnalf_backends(weights: list[Path]) -> dict[str, NnalfExtractor]:
 def time_nnalf(
     extractors: dict[str, NnalfExtractor], samples: list[Any], model: TactileModel, repeats: int
 ) -> dict[str, dict[str, Any]]:
-    """Frame -> features and the network alone, the backends in turn on each frame."""
+    """Frame -> features and the network alone, the backends in turn on each pass over the frames."""
     frame_t: dict[str, list[float]] = {n: [] for n in extractors}
     net_t: dict[str, list[float]] = {n: [] for n in extractors}
     calls: dict[str, tuple[Callable[[int], object], Callable[[int], object]]] = {}
@@ -110,16 +112,17 @@ def time_nnalf(
         calls[name] = (frame, net)
         for i in range(min(10, len(samples))):  # warm-up (a traced network optimises on first use)
             frame(i)
-    for r in range(repeats):
-        i = r % len(samples)
+    for start in range(0, repeats, len(samples)):
         for name, (frame, net) in calls.items():
-            t0 = time.perf_counter()
-            frame(i)
-            t1 = time.perf_counter()
-            net(i)
-            t2 = time.perf_counter()
-            frame_t[name].append(t1 - t0)
-            net_t[name].append(t2 - t1)
+            for r in range(start, min(start + len(samples), repeats)):
+                i = r % len(samples)
+                t0 = time.perf_counter()
+                frame(i)
+                t1 = time.perf_counter()
+                net(i)
+                t2 = time.perf_counter()
+                frame_t[name].append(t1 - t0)
+                net_t[name].append(t2 - t1)
     base = next(iter(extractors), None)
     report = {}
     for name in extractors:

@@ -138,6 +138,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="NNaLF checkpoints to add as rows (a shipped one's name or a file)",
     )
     parser.add_argument("--data", type=Path, default=DATA, help="frames, background.png and labels.json")
+    parser.add_argument(
+        "--int8", action="store_true", help="add a row of NNaLF's int8 network (ONNX Runtime), 'nnalf-int8'"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads for NNaLF (default 1)")
     parser.add_argument("--figure", type=Path, default=None, help="write the overlays to this PNG")
     args = parser.parse_args(argv)
@@ -158,6 +161,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     for method in args.methods:
         options: dict[str, Any] = {"threads": args.threads} if method == "nnalf" else {}
         rows.append((method, make_extractor(method, **options)))
+    if args.int8:
+        int8 = make_extractor("nnalf", backend="onnxruntime", precision="int8", threads=args.threads)
+        rows.append(("nnalf-int8", int8))
     for w in args.weights:
         rows.append((f"nnalf:{w}", make_extractor("nnalf", weights=w, threads=args.threads)))
     results: dict[str, Any] = {}
@@ -166,7 +172,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, extractor in rows:
         res, lines = evaluate(extractor, labels, args.data)
         results[name] = res
-        drawn.append((name if name in METHODS else f"nnalf:{Path(name[6:]).stem}", lines))
+        drawn.append((name if name in (*METHODS, "nnalf-int8") else f"nnalf:{Path(name[6:]).stem}", lines))
         for frame, f in res["frames"].items():
             if f is None:
                 print(f"{name} | {frame} | missed | missed")
