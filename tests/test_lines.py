@@ -12,6 +12,7 @@ from shared.perception.lines import (
     crest_depth,
     crest_discrepancy,
     discrepancy_rate,
+    fit_line_grid,
     fit_line_weighted,
     line_discrepancy,
     line_pixels,
@@ -151,6 +152,45 @@ def test_fit_weights_pull_the_line() -> None:
 def test_fit_rejects_bad_input(points: np.ndarray, weights: np.ndarray | None) -> None:
     with pytest.raises(ValueError):
         fit_line_weighted(points, weights)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_grid_fit_is_the_point_fit_of_the_grid(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    h, w = 96, 128
+    sx, sy = (2.5, 2.5) if seed % 2 else (2.5, 3.0)
+    # A stripe at a random angle, some holes and stray pixels: the region's weights.
+    v, u = np.mgrid[0:h, 0:w]
+    angle = rng.uniform(-math.pi / 2, math.pi / 2)
+    dist = np.abs(-(u - rng.uniform(40, 90)) * math.sin(angle) + (v - rng.uniform(30, 70)) * math.cos(angle))
+    weights = np.where(dist < rng.uniform(2.0, 8.0), rng.uniform(0.1, 1.0, (h, w)), 0.0)
+    weights[rng.random((h, w)) < 0.05] = 0.0
+    weights[rng.integers(0, h, 5), rng.integers(0, w, 5)] = 0.3
+    xs, ys = (np.arange(w) + 0.5) * sx - 0.5, (np.arange(h) + 0.5) * sy - 0.5
+    jj, ii = np.nonzero(weights)
+    expected = fit_line_weighted(np.stack([xs[ii], ys[jj]], axis=1), weights[jj, ii])
+    got = fit_line_grid(weights, xs, ys)
+    assert got.angle_rad == pytest.approx(expected.angle_rad, abs=1e-12)
+    np.testing.assert_allclose(got.center_px, expected.center_px, atol=1e-9)
+    assert got.length_px == pytest.approx(expected.length_px, abs=1e-9)
+    assert got.endpoints_px is not None and expected.endpoints_px is not None
+    np.testing.assert_allclose(got.endpoints_px, expected.endpoints_px, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "weights",
+    [
+        np.zeros((4, 5)),
+        np.eye(4, 5) * [[1.0], [0.0], [0.0], [0.0]],  # one point
+        np.full((4, 5), -1.0),
+        np.full((4, 5), np.nan),
+        np.ones((4, 4)),  # xs of 5 for 4 columns
+        np.ones(5),
+    ],
+)
+def test_grid_fit_rejects_bad_input(weights: np.ndarray) -> None:
+    with pytest.raises(ValueError):
+        fit_line_grid(weights, np.arange(5.0), np.arange(4.0))
 
 
 # --- line_to_features -------------------------------------------------------------------------------

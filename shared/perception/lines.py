@@ -170,6 +170,45 @@ def fit_line_weighted(points_px: np.ndarray, weights: np.ndarray | None = None) 
     return ContourLine(center_px=center, angle_rad=angle, length_px=t_max - t_min, endpoints_px=ends)
 
 
+def fit_line_grid(weights: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> ContourLine:
+    """:func:`fit_line_weighted` of the points of a grid: point (xs[i], ys[j]) with weight
+    ``weights[j, i]`` (>= 0; 0 is no point). The same line from the
+    grid's row and column sums, without listing the points: how NNaLF fits its region, where
+    listing a region's pixels and fitting them took three times as long.
+
+    Raises ValueError as :func:`fit_line_weighted` does.
+    """
+    w = np.asarray(weights, dtype=float)
+    x, y = np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)
+    if w.ndim != 2 or x.shape != (w.shape[1],) or y.shape != (w.shape[0],):
+        raise ValueError(f"weights must be (len(ys), len(xs)), got {w.shape} for {x.shape}, {y.shape}")
+    # Few whole-grid passes (each costs, with the network's run just before): a NaN or inf in the
+    # weights makes their minimum or their sum so; a negative one, the minimum.
+    w_x, w_y = w.sum(axis=0), w.sum(axis=1)
+    w_sum = float(w_x.sum())
+    if not (math.isfinite(w_sum) and math.isfinite(float(x.sum() + y.sum()))):
+        raise ValueError("weights, xs and ys must be finite")
+    if not float(w.min()) >= 0.0:
+        raise ValueError("weights must be finite and non-negative")
+    if int(np.count_nonzero(w)) < 2:
+        raise ValueError("fit_line_grid needs at least two points with positive weight")
+    mean = np.array([w_x @ x, w_y @ y]) / w_sum
+    dx, dy = x - mean[0], y - mean[1]
+    sxx = float(w_x @ (dx * dx)) / w_sum
+    syy = float(w_y @ (dy * dy)) / w_sum
+    sxy = float(dy @ (w @ dx)) / w_sum
+    if sxx + syy <= 1e-18:
+        raise ValueError("fit_line_grid needs at least two distinct points")
+    angle = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    direction = np.array([math.cos(angle), math.sin(angle)])
+    t = np.add.outer(dy * direction[1], dx * direction[0])  # each point's position along the line
+    t_min = float(np.where(w > 0.0, t, np.inf).min())
+    t_max = float(np.where(w > 0.0, t, -np.inf).max())
+    center = mean + direction * (t_min + t_max) / 2.0
+    ends = np.stack([mean + direction * t_min, mean + direction * t_max])
+    return ContourLine(center_px=center, angle_rad=angle, length_px=t_max - t_min, endpoints_px=ends)
+
+
 def with_extent(line: ContourLine, points_px: np.ndarray) -> ContourLine:
     """The line with its segment set to the extent of points (N >= 1, [x, y]) projected on it.
 

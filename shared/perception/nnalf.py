@@ -1,7 +1,7 @@
 """NNaLF (section III.C): a UNet++ segmenter with a ResNet18 encoder, then a weighted line fit.
 
 The network segments the target contour's contact region in the raw RGB tactile image; the
-region's weighted principal axis (:func:`~shared.perception.lines.fit_line_weighted`) is the
+region's weighted principal axis (:func:`~shared.perception.lines.fit_line_grid`) is the
 contour line, which :func:`~shared.perception.lines.line_to_features` turns into the
 tactile points s1, s2 and the contour features xi like the classical extractors' lines.
 
@@ -61,7 +61,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the usual name)
 from torch import nn
 
-from shared.perception.lines import ContourLine, fit_line_weighted
+from shared.perception.lines import ContourLine, fit_line_grid
 
 SENSOR_SIZE = (320, 240)  # (width, height) of the sensor's image [px]
 HIGHPASS_SIGMA_FULLRES_PX = 25.0  # [px of the 320 x 240 image] the background estimate's scale
@@ -523,18 +523,16 @@ def line_from_probability(
         keep = (labels == int(np.argmin(nearest))).astype(np.uint8)
     else:
         keep = binary
-    ys, xs = np.nonzero(keep)
-    weights = p[ys, xs].astype(float)
+    weights = np.where(keep > 0, p.astype(float), 0.0)
     if weighting == "per_length":
         inside = cv2.distanceTransform(keep, cv2.DIST_L2, 3)
         reach = math.ceil(float(inside.max()))
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
         half_width = cv2.dilate(inside, disc)
-        weights /= np.maximum(half_width[ys, xs], 0.5)
+        weights /= np.maximum(half_width, 0.5)
     # Pixel centres of the small image in the sensor's pixel coordinates.
-    pts = np.stack([(xs + 0.5) * sx - 0.5, (ys + 0.5) * sy - 0.5], axis=1)
     try:
-        return fit_line_weighted(pts, weights)
+        return fit_line_grid(weights, (np.arange(w) + 0.5) * sx - 0.5, (np.arange(h) + 0.5) * sy - 0.5)
     except ValueError:
         return None
 
