@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -255,6 +256,25 @@ def test_crest_depth_ignores_nans() -> None:
     depth[118:123, 159:162] = np.nan
     depth[119, :] = 0.020
     assert crest_depth(depth, 160.0, 120.0) == pytest.approx(0.020)
+
+
+def test_crest_depth_is_the_nan_median_definition() -> None:
+    # The fast paths (all finite: median of three, or np.median at the edge) against the plain
+    # definition: the minimum over the window's rows of each row's NaN-ignoring median.
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        depth = rng.uniform(0.019, 0.022, (H, W))
+        if trial % 3 == 0:
+            depth[rng.random((H, W)) < 0.2] = np.nan
+        u, v = float(rng.choice([0, 1, W - 1, rng.uniform(0, W - 1)])), float(rng.uniform(0, H - 1))
+        ui, vi = round(u), round(v)
+        patch = depth[max(vi - 6, 0) : vi + 7, max(ui - 1, 0) : ui + 2]
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            rows = np.nanmedian(patch, axis=1)
+        rows = rows[np.isfinite(rows)]
+        expected = float(rows.min()) if rows.size else None
+        assert crest_depth(depth, u, v, 6) == expected
 
 
 # --- metrics ------------------------------------------------------------------------------------------

@@ -237,11 +237,16 @@ def crest_depth(depth_m: np.ndarray, u: float, v: float, window_px: int = CREST_
     rows = slice(max(vi - window_px, 0), min(vi + window_px + 1, h))
     cols = slice(max(ui - 1, 0), min(ui + 2, w))
     patch = depth_m[rows, cols]
-    finite = np.isfinite(patch)
-    if patch.size == 0 or not finite.any():
+    if patch.size == 0:
         return None
-    if finite.all():  # the usual case: np.median, a tenth of np.nanmedian's cost, the same numbers
+    finite = np.isfinite(patch)
+    if finite.all() and patch.shape[1] == 3:  # the usual case: the median of three, np.median's
+        a, b, c = patch[:, 0], patch[:, 1], patch[:, 2]
+        per_row = np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))
+    elif finite.all():  # at the image's edge: np.median, a tenth of np.nanmedian's cost
         per_row = np.median(patch, axis=1)
+    elif not finite.any():
+        return None
     else:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows give NaN, dropped below

@@ -268,9 +268,8 @@ class OnnxSegmenter:
         if shape != (1, 3, h, w):
             raise ValueError(f"{self.path}: input shape {shape}, the checkpoint's is {(1, 3, h, w)}")
         self._normalise = UNetPlusPlus.normaliser(self.config)
-        self._input = np.zeros((1, 3, h, w), np.float32)
         for _ in range(2):  # the first runs allocate the arena
-            self._session.run([OUTPUT_NAME], {INPUT_NAME: self._input})
+            self._session.run([OUTPUT_NAME], {INPUT_NAME: np.zeros((1, 3, h, w), np.float32)})
 
     @property
     def device(self) -> Any:
@@ -280,9 +279,12 @@ class OnnxSegmenter:
 
     def probabilities(self, rgb: np.ndarray) -> np.ndarray:
         """Contact probabilities (h, w) float32 at the input size of one RGB frame."""
-        self._input[0] = self._normalise.numpy(resize_rgb(rgb, self.config.input_size))
-        logits = self._session.run([OUTPUT_NAME], {INPUT_NAME: self._input})[0][0, 0]
-        return (0.5 + 0.5 * np.tanh(0.5 * logits)).astype(np.float32)  # the logistic, without overflow
+        normalised = self._normalise.numpy(resize_rgb(rgb, self.config.input_size))[None]
+        p = np.multiply(self._session.run([OUTPUT_NAME], {INPUT_NAME: normalised})[0][0, 0], np.float32(0.5))
+        np.tanh(p, out=p)  # the logistic as 0.5 + 0.5 tanh(x / 2): no overflow; in place, float32
+        p *= np.float32(0.5)
+        p += np.float32(0.5)
+        return p
 
 
 def write_beside(weights: str | Path, precision: OnnxPrecision) -> Path:
