@@ -64,9 +64,9 @@ class SegmenterConfig(NodeConfig):
     method: Method = "nnalf"
     device: Literal["auto", "cpu", "cuda"] = "auto"  # NNaLF's; auto: CUDA when torch sees one
     # NNaLF's inference: auto = ONNX Runtime on the CPU (shared/perception/nnalf_onnx.py), torch on CUDA;
-    # precision "int8" is ONNX Runtime's quantized network
+    # precision "int8" is ONNX Runtime's quantized network, auto: int8 on ONNX Runtime, fp32 on torch
     backend: Literal["auto", "torch", "onnxruntime"] = "auto"
-    precision: Literal["fp32", "int8"] = "fp32"
+    precision: Literal["auto", "fp32", "int8"] = "auto"
     threads: int | None = Field(None, ge=1, le=256)  # torch's (NNaLF) and OpenCV's threads; None: as they are
     # NNaLF's checkpoint: a shipped one by name ("nnalf") or a file (None: "nnalf")
     weights: str | None = None
@@ -83,7 +83,7 @@ class SegmenterConfig(NodeConfig):
     def _nnalf_only(self) -> SegmenterConfig:
         if self.method != "nnalf" and self.weights is not None:
             raise ValueError(f"segmenter.weights are NNaLF's, but method = {self.method!r}")
-        if self.method != "nnalf" and (self.backend != "auto" or self.precision != "fp32"):
+        if self.method != "nnalf" and (self.backend != "auto" or self.precision not in ("auto", "fp32")):
             raise ValueError(f"segmenter.backend and precision are NNaLF's, but method = {self.method!r}")
         if self.method != "nnalf" and self.device == "cuda":
             raise ValueError(f"device 'cuda' is NNaLF's; the classical {self.method!r} runs on the CPU")
@@ -296,7 +296,7 @@ def build_segmenter(config: SegmenterConfig, model: TactileModel) -> SegmenterNo
         extractor: Extractor = nnalf
         device = str(nnalf.segmenter.device)
         if nnalf.segmenter.backend != "torch":
-            device += f" ({nnalf.segmenter.backend}, {config.precision})"
+            device += f" ({nnalf.segmenter.backend}, {nnalf.segmenter.precision})"
     else:
         extractor = make_extractor(config.method)
     background = None if config.background is None else load_background(config.background, model)

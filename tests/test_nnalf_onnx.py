@@ -140,6 +140,8 @@ def test_backend_choices_and_errors(tmp_path: Path) -> None:
         resolve_backend("tensorrt", cpu)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="int8"):
         make_nnalf_extractor(backend="torch", precision="int8")
+    assert make_nnalf_extractor(precision="auto", threads=1).segmenter.precision == "int8"  # type: ignore[union-attr]
+    assert make_nnalf_extractor(backend="torch", precision="auto").segmenter.precision == "fp32"
     with pytest.raises(ValueError, match="bf16"):
         make_nnalf_extractor(backend="onnxruntime", precision="bf16")
     with pytest.raises(ValueError, match="checkpoint"):
@@ -158,10 +160,16 @@ def test_the_segmenter_service_takes_the_backend(cache: Path) -> None:
         SegmenterConfig(method="nnalf", device="cpu", backend="onnxruntime", threads=1), TactileModel()
     )
     assert node.extractor.segmenter.backend == "onnxruntime"  # type: ignore[attr-defined]
-    assert node.health_details()["device"] == "cpu (onnxruntime, fp32)"
+    # precision "auto" (the default): the int8 network on ONNX Runtime, fp32 on torch.
+    assert node.health_details()["device"] == "cpu (onnxruntime, int8)"
+    fp32_config = SegmenterConfig(method="nnalf", device="cpu", precision="fp32", threads=1)
+    fp32_node = build_segmenter(fp32_config, TactileModel())
+    assert fp32_node.health_details()["device"] == "cpu (onnxruntime, fp32)"
     torch_config = SegmenterConfig(method="nnalf", device="cpu", backend="torch")
     torch_node = build_segmenter(torch_config, TactileModel())
     assert torch_node.health_details()["device"] == "cpu"
+    assert torch_node.extractor.segmenter.precision == "fp32"  # type: ignore[attr-defined]
+    assert SegmenterConfig(method="ealf").precision == "auto"  # a classical method takes the default
     for bad in ({"backend": "onnxruntime"}, {"precision": "int8"}):
         with pytest.raises(ValidationError, match="NNaLF"):
             SegmenterConfig(method="ealf", **bad)

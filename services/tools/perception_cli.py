@@ -185,7 +185,7 @@ def _load_extractor(
     method: str,
     threads: int | None = None,
     backend: str = "auto",
-    precision: str = "fp32",
+    precision: str = "auto",
     weights: str | None = None,
 ) -> tuple[Extractor | None, str]:
     """The extractor of ``method`` and "" or None and why it is not available."""
@@ -194,7 +194,7 @@ def _load_extractor(
     options: dict[str, Any] = {}
     if method == "nnalf" and threads is not None:
         options["threads"] = threads
-    if method == "nnalf" and (backend != "auto" or precision != "fp32"):
+    if method == "nnalf":
         options.update(backend=backend, precision=precision)
     if weights is not None:
         options["weights"] = weights
@@ -698,7 +698,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="NNaLF's inference (the segmenter's backend; auto: ONNX Runtime on the CPU)",
     )
     extract.add_argument(
-        "--precision", choices=("fp32", "int8"), default="fp32", help="NNaLF's ONNX Runtime precision"
+        "--precision",
+        choices=("auto", "fp32", "int8"),
+        default="auto",
+        help="NNaLF's (the segmenter's precision; auto: int8 on ONNX Runtime, fp32 on torch)",
     )
     extract.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     extract.add_argument("images", nargs="+", help="tactile images, 320 x 240 RGB")
@@ -718,7 +721,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--backend", choices=("auto", "torch", "onnxruntime"), default="auto", help="NNaLF's inference"
     )
     evaluate.add_argument(
-        "--precision", choices=("fp32", "int8"), default="fp32", help="NNaLF's ONNX Runtime precision"
+        "--precision",
+        choices=("auto", "fp32", "int8"),
+        default="fp32",
+        help="NNaLF's (default fp32, Table I's reference; auto: the segmenter's default)",
     )
     evaluate.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     evaluate.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -184,7 +184,7 @@ def make_nnalf_extractor(
     threshold: float = 0.5,
     min_area_px: float = 150.0,
     weighting: Weighting = "per_length",
-    precision: Precision | Literal["int8"] = "fp32",
+    precision: Precision | Literal["int8", "auto"] = "fp32",
     layout: MemoryLayout = "channels_last",
     device: Device = "cpu",
     join_gap_px: float = JOIN_GAP_PX,
@@ -195,12 +195,15 @@ def make_nnalf_extractor(
 
     ``threads``: if given, ``torch.set_num_threads`` (a process-wide setting, so only on request)
     and ONNX Runtime's session threads. ``backend`` (:func:`resolve_backend`): ONNX Runtime
-    (``precision`` "fp32" or "int8"; ``mode`` and ``layout`` are torch's) or the torch reference
+    (``precision`` "fp32" or "int8"; ``mode`` and ``layout`` are torch's; "auto": int8 on ONNX
+    Runtime, fp32 on torch, the segmenter service's default) or the torch reference
     (traced fp32 in channels_last memory by default, see the weights' README). Per-length weights;
     ``device``: see :func:`resolve_device`.
     """
     target = resolve_device(device)  # before loading anything: a bad device is a config error
     chosen = resolve_backend(backend, target)
+    if precision == "auto":  # the fastest of the same accuracy on each backend (docs/perception.md)
+        precision = "int8" if chosen == "onnxruntime" else "fp32"
     if threads is not None:
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
