@@ -166,6 +166,10 @@ def test_extract_takes_nnalf_weights_only(tmp_path: Path, capsys: pytest.Capture
     missing = tmp_path / "none.pt"
     assert run(["extract", "--method", "nnalf", "--weights", str(missing), image]) == 2
     assert str(missing) in capsys.readouterr().err
+    # A precision the backend has not: said in its own words, not as a missing extractor.
+    assert run(["extract", "--method", "nnalf", "--backend", "torch", "--precision", "int8", image]) == 2
+    err = capsys.readouterr().err
+    assert "ONNX Runtime's" in err and "registered" not in err
 
 
 def test_extract_nnalf_says_when_it_is_not_available(capsys: pytest.CaptureFixture[str]) -> None:

@@ -200,7 +200,9 @@ def _load_extractor(
         options["weights"] = weights
     try:
         return make_extractor(method, **options), ""
-    except Exception as error:  # any failure to build it (unregistered, weights missing) means unavailable
+    except ValueError as error:  # a bad option or checkpoint: its own words say what to change
+        return None, f"{method}: {error}"
+    except Exception as error:  # any other failure to build it (unregistered, no torch) means unavailable
         if method == "nnalf":
             return None, (
                 f"nnalf is not available: {error} (the NNaLF segmenter must be registered in "
