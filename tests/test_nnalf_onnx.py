@@ -177,7 +177,7 @@ def test_the_segmenter_service_takes_the_backend(cache: Path) -> None:
         SegmenterConfig(method="nnalf", backend="tensorrt")  # type: ignore[arg-type]
 
 
-def _qdq_model(op: str, out_scale: float) -> object:
+def _qdq_model(op: str, out_scale: float, sizes: tuple[int, ...] = (1, 8, 24, 32)) -> object:
     """x -> quantize (scale 0.05) -> dequantize -> ``op`` -> quantize (out_scale) -> dequantize:
     a MaxPool 3x3/2, or a nearest-neighbour Resize to twice the size."""
     from onnx import TensorProto, helper, numpy_helper
@@ -187,7 +187,7 @@ def _qdq_model(op: str, out_scale: float) -> object:
         numpy_helper.from_array(np.array(out_scale, np.float32), "s_out"),
         numpy_helper.from_array(np.array(3, np.uint8), "z_in"),
         numpy_helper.from_array(np.array(3, np.uint8), "z_out"),
-        numpy_helper.from_array(np.array([1, 8, 24, 32], np.int64), "sizes"),
+        numpy_helper.from_array(np.array(sizes, np.int64), "sizes"),
     ]
     if op == "MaxPool":
         middle = helper.make_node("MaxPool", ["xd"], ["p"], kernel_shape=[3, 3], strides=[2, 2], pads=[1] * 4)
@@ -242,6 +242,8 @@ def test_int8_rewrites_keep_the_outputs_bit_for_bit(op: str) -> None:
     np.testing.assert_array_equal(y, before)
     # Another scale after it: not the same numbers, so it stays.
     assert rewrite(_qdq_model(op, 0.07)) == 0
+    if op == "Resize":  # a scale that is no whole number: the sizes would not be exact, it stays
+        assert rewrite(_qdq_model(op, 0.05, (1, 8, 25, 33))) == 0
 
 
 def test_shipped_int8_models_are_rewritten() -> None:

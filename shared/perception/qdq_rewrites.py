@@ -2,7 +2,7 @@
 with the same outputs bit for bit. Each takes the graph as :mod:`onnxruntime.quantization` wrote
 it and changes it in place; :func:`shared.perception.nnalf_onnx.quantize_int8` applies them.
 
-Both work around a kernel choice of ONNX Runtime (1.2x, CPU provider, one thread), measured on
+Both work around a kernel choice of ONNX Runtime (1.32, CPU provider, one thread), measured on
 NNaLF's int8 network: its fused uint8 max pool and its NHWC nearest-neighbour resize are generic
 loops, where the blocked fp32 pool and the NCHW resize are fast. Neither changes a value: a max
 commutes with rounding to a grid, and a nearest-neighbour resize copies values.
@@ -107,6 +107,8 @@ def upsample_per_plane(model: Any) -> int:
         if not _same_quantization(dq, q, constants) or len(shape_in) != 4 or len(shape_out) != 4:
             continue
         if min(shape_in + shape_out) < 1 or shape_in[:2] != shape_out[:2] or q.output[0] in outputs:
+            continue
+        if shape_out[2] % shape_in[2] or shape_out[3] % shape_in[3]:  # whole scales only: exact sizes
             continue
         n, c, h, w = shape_in
         tag = f"{resize.name or 'resize'}_per_plane"
