@@ -196,6 +196,27 @@ def test_line_from_probability_maps_back_to_sensor_pixels() -> None:
         line_from_probability(prob, (W, H), threshold=1.0)
 
 
+def test_line_from_probability_joins_pieces_of_one_contour() -> None:
+    # A band broken by a gap of 4 input px (10 sensor px, under join_gap_px) is one region: the
+    # line spans both pieces. With no joining, the piece nearest the centre alone.
+    band = _band((64.0, 48.0), 0.0, 4.0, (96, 128))
+    band[:, :8] = 0.0
+    band[:, 120:] = 0.0
+    broken = band.copy()
+    broken[:, 70:74] = 0.0
+    whole = line_from_probability(band, (W, H))
+    joined = line_from_probability(broken, (W, H))
+    alone = line_from_probability(broken, (W, H), join_gap_px=0.0)
+    assert whole is not None and joined is not None and alone is not None
+    assert joined.length_px == pytest.approx(whole.length_px, abs=1.0)
+    assert alone.length_px < 0.6 * whole.length_px
+    # A gap beyond join_gap_px (16 input px = 40 sensor px) leaves the pieces apart.
+    far = band.copy()
+    far[:, 56:72] = 0.0
+    apart = line_from_probability(far, (W, H))
+    assert apart is not None and apart.length_px < 0.6 * whole.length_px
+
+
 # --- training ----------------------------------------------------------------------------------------
 
 

@@ -499,13 +499,12 @@ def line_from_probability(
     binary = (p > threshold).astype(np.uint8)
     if int(binary.sum()) * sx * sy < min_area_px:
         return None
-    grouping = binary
+    n, labels = cv2.connectedComponents(binary, connectivity=8)
     reach = round(0.5 * join_gap_px / sx)  # each piece grown by half the gap, at the input's size
-    if reach > 0:
+    if n > 2 and reach > 0:  # pieces (one region, most frames, needs no grouping): join close ones
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
-        grouping = cv2.dilate(binary, disc)
-    n, labels = cv2.connectedComponents(grouping, connectivity=8)
-    labels *= binary  # the regions are the segmented pixels of each group
+        n, labels = cv2.connectedComponents(cv2.dilate(binary, disc), connectivity=8)
+        labels *= binary  # the regions are the segmented pixels of each group
     if n > 2:
         flat = labels.ravel()
         mass = np.bincount(flat, weights=p.ravel(), minlength=n)
