@@ -192,10 +192,10 @@ def _load_extractor(
     if method != "nnalf" and weights is not None:
         return None, f"{method}: --weights are NNaLF's"
     options: dict[str, Any] = {}
-    if method == "nnalf" and threads is not None:
-        options["threads"] = threads
     if method == "nnalf":
         options.update(backend=backend, precision=precision)
+        if threads is not None:
+            options["threads"] = threads
     if weights is not None:
         options["weights"] = weights
     try:

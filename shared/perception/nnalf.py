@@ -157,7 +157,7 @@ def _channels(base: int, width: float) -> int:
 # --- input normalisation -------------------------------------------------------------------------
 
 
-_LOG1P_U8 = np.log(np.arange(256, dtype=np.float32) + np.float32(1.0)).astype(np.float32)
+_LOG1P_U8 = np.log(np.arange(256, dtype=np.float32) + np.float32(1.0))  # log(I + 1), float32
 
 
 def _gaussian_taps(sigma: float) -> torch.Tensor:
@@ -185,7 +185,7 @@ class PerImageNormalise(nn.Module):
         self.radius = (taps.numel() - 1) // 2
         self.register_buffer("taps_x", taps.view(1, 1, 1, -1).repeat(3, 1, 1, 1), persistent=False)
         self.register_buffer("taps_y", taps.view(1, 1, -1, 1).repeat(3, 1, 1, 1), persistent=False)
-        self._taps_np = taps.numpy().astype(np.float32)
+        self._taps_np = taps.numpy()  # the same taps for numpy(), without a torch call per frame
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         # Always fp32: a log ratio of a few percent is below bf16's resolution at log(255).
@@ -224,7 +224,7 @@ class PerImageNormalise(nn.Module):
             low = (sums / counts[..., None]).astype(np.float32)
         taps = self._taps_np
         low = cv2.sepFilter2D(low, cv2.CV_32F, taps, taps, borderType=cv2.BORDER_REPLICATE)
-        if self.pool > 1:  # OpenCV's linear resize has half-pixel centres and clamps, as torch's
+        if k > 1:  # OpenCV's linear resize has half-pixel centres and clamps, as torch's
             low = cv2.resize(low, (w, h), interpolation=cv2.INTER_LINEAR)
         out = (x - low) * np.float32(self.scale)
         return np.ascontiguousarray(out.transpose(2, 0, 1))

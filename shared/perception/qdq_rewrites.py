@@ -31,12 +31,28 @@ def _same_quantization(a: Any, b: Any, constants: dict[str, np.ndarray]) -> bool
     )
 
 
-def _readers(graph: Any) -> dict[str, list[Any]]:
-    out: dict[str, list[Any]] = {}
-    for node in graph.node:
-        for name in node.input:
-            out.setdefault(name, []).append(node)
-    return out
+class _Index:
+    """Who makes and who reads each tensor of a graph, its constants and its outputs."""
+
+    def __init__(self, graph: Any) -> None:
+        self.graph = graph
+        self.producer = {out: node for node in graph.node for out in node.output}
+        self.readers: dict[str, list[Any]] = {}
+        for node in graph.node:
+            for name in node.input:
+                self.readers.setdefault(name, []).append(node)
+        self.constants = _constants(graph)
+        self.outputs = {o.name for o in graph.output}
+
+    def unread(self, node: Any, reader: Any) -> bool:
+        """Take ``reader`` off ``node``'s readers; remove ``node`` if nothing reads it any more
+        (whether it was removed)."""
+        readers = self.readers[node.output[0]]
+        readers.remove(reader)
+        if readers or node.output[0] in self.outputs:
+            return False
+        self.graph.node.remove(node)
+        return True
 
 
 def pool_before_quantizing(graph: Any) -> int:
@@ -49,23 +65,18 @@ def pool_before_quantizing(graph: Any) -> int:
     Rounding to a grid is monotone, so the max of the quantized values is the quantized max: the
     outputs are bit for bit the same.
     """
-    producer = {out: node for node in graph.node for out in node.output}
-    readers = _readers(graph)
-    constants = _constants(graph)
-    outputs = {o.name for o in graph.output}
+    index = _Index(graph)
     rewired = 0
     for pool in [n for n in graph.node if n.op_type == "MaxPool"]:
-        dq = producer.get(pool.input[0])
-        q = producer.get(dq.input[0]) if dq is not None and dq.op_type == "DequantizeLinear" else None
-        after = readers.get(pool.output[0], [])
+        dq = index.producer.get(pool.input[0])
+        q = index.producer.get(dq.input[0]) if dq is not None and dq.op_type == "DequantizeLinear" else None
+        after = index.readers.get(pool.output[0], [])
         if q is None or q.op_type != "QuantizeLinear" or [n.op_type for n in after] != ["QuantizeLinear"]:
             continue
-        if not _same_quantization(q, after[0], constants):
+        if not _same_quantization(q, after[0], index.constants):
             continue
         pool.input[0] = q.input[0]
-        readers[dq.output[0]].remove(pool)
-        if not readers[dq.output[0]] and dq.output[0] not in outputs:
-            graph.node.remove(dq)
+        index.unread(dq, pool)
         rewired += 1
     return rewired
 
@@ -89,24 +100,21 @@ def upsample_per_plane(model: Any) -> int:
         v.name: [d.dim_value if d.HasField("dim_value") else 0 for d in v.type.tensor_type.shape.dim]
         for v in [*inferred.value_info, *inferred.input, *inferred.output]
     }
-    producer = {out: node for node in graph.node for out in node.output}
-    readers = _readers(graph)
-    constants = _constants(graph)
-    outputs = {o.name for o in graph.output}
+    index = _Index(graph)
     replaced = 0
     for resize in [n for n in graph.node if n.op_type == "Resize"]:
         attrs = {a.name: helper.get_attribute_value(a) for a in resize.attribute}
         if attrs.get("mode", b"nearest") != b"nearest":
             continue
-        dq = producer.get(resize.input[0])
-        after = readers.get(resize.output[0], [])
+        dq = index.producer.get(resize.input[0])
+        after = index.readers.get(resize.output[0], [])
         if dq is None or dq.op_type != "DequantizeLinear" or [n.op_type for n in after] != ["QuantizeLinear"]:
             continue
         q = after[0]
         shape_in, shape_out = shapes.get(dq.output[0], []), shapes.get(resize.output[0], [])
-        if not _same_quantization(dq, q, constants) or len(shape_in) != 4 or len(shape_out) != 4:
+        if not _same_quantization(dq, q, index.constants) or len(shape_in) != 4 or len(shape_out) != 4:
             continue
-        if min(shape_in + shape_out) < 1 or shape_in[:2] != shape_out[:2] or q.output[0] in outputs:
+        if min(shape_in + shape_out) < 1 or shape_in[:2] != shape_out[:2] or q.output[0] in index.outputs:
             continue
         if shape_out[2] % shape_in[2] or shape_out[3] % shape_in[3]:  # whole scales only: exact sizes
             continue
@@ -127,10 +135,8 @@ def upsample_per_plane(model: Any) -> int:
         at = list(graph.node).index(resize)
         graph.node.remove(resize)
         graph.node.remove(q)
-        readers[dq.output[0]].remove(resize)
-        if not readers[dq.output[0]] and dq.output[0] not in outputs:
-            graph.node.remove(dq)
-            at -= 1
+        if index.unread(dq, resize):
+            at -= 1  # it came before the resize
         for i, node in enumerate(nodes):
             graph.node.insert(at + i, node)
         replaced += 1
